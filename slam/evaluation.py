@@ -16,7 +16,8 @@ mIoU null, images smaller than the 11-pixel SSIM window -> SSIM null):
     ate_rmse_cm, ate_mean_cm, ate_splatam_cm, ate_alignment, ate_scale,
     depth_l1_cm, psnr, psnr_splatam, ssim, ms_ssim, miou (leaf level, percent), miou_levels (root first),
     gaussians, params_mb, semantic_params_mb, decoder_params_mb (MB = 2**20 bytes of float32 parameters),
-    plus the `timing` entries (tracking_ms_per_iter, mapping_ms_per_iter, s_per_frame, wall_s).
+    plus the `timing` entries (tracking_ms_per_iter, mapping_ms_per_iter, tracking_iters_per_frame,
+    mapping_iters_per_frame, s_per_frame, wall_s).
 """
 
 from __future__ import annotations
@@ -100,7 +101,8 @@ def render_at(
     codec: SemanticCodec | None,
     backend: str = "auto",
 ) -> FrameRender:
-    """Render the system's map at any pose; semantics decoded tree-consistently when the codec has them."""
+    """Render the system's map at any pose; semantics decoded tree-consistently when the codec has them,
+    with the inter-level decoder's opinion added when the system has one (see slam.semantics.codec)."""
     semantic = has_semantics(codec)
     if semantic and system.map.dim != codec.dim:
         raise SlamError(
@@ -109,7 +111,9 @@ def render_at(
     out = system.map.render(camera, world_to_camera, semantics=semantic, backend=backend)
     class_ids = levels = None
     if semantic:
-        decoded = codec.decode(out.features)
+        loss = system.semantic_loss
+        scorer = loss.leaf_log_probs if loss is not None and loss.decoder is not None else None
+        decoded = codec.decode(out.features, leaf_scorer=scorer)
         class_ids, levels = decoded.class_ids, decoded.nodes
     return FrameRender(out.color, out.depth, out.silhouette, class_ids, levels)
 

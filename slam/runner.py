@@ -140,10 +140,14 @@ class RunTiming:
             self.mapping_iterations += result.mapping.iterations
 
     def summary(self) -> dict[str, float | None]:
-        """Flat timing metrics: ms per tracking/mapping iteration, median s per frame, SLAM wall time."""
+        """Flat timing metrics: ms per tracking/mapping iteration, iterations per frame, median s per frame,
+        SLAM wall time."""
+        frames = len(self.frame_seconds)
         return {
             "tracking_ms_per_iter": _per_iteration(self.tracking_seconds, self.tracking_iterations),
             "mapping_ms_per_iter": _per_iteration(self.mapping_seconds, self.mapping_iterations),
+            "tracking_iters_per_frame": self.tracking_iterations / frames if frames else None,
+            "mapping_iters_per_frame": self.mapping_iterations / frames if frames else None,
             "s_per_frame": statistics.median(self.frame_seconds) if self.frame_seconds else None,
             "wall_s": math.fsum(self.frame_seconds),
         }

@@ -299,3 +299,32 @@ def test_palette_is_deterministic_distinct_and_legend_renders(tmp_path):
     from PIL import Image
 
     assert np.array_equal(np.asarray(Image.open(tmp_path / "legend.png")), legend)
+
+
+def test_leaf_scorer_resolves_blends_that_the_path_alone_decodes_to_a_third_class():
+    """A boundary pixel mixing chair (0, 0, 0) and saw (1, 2, 1): sibling slots are shared across subtrees, so
+    chair's ancestors with saw's last sibling index name table (0, 0, 1), a class on neither side."""
+    codec = build_codec(uneven_tree(), "onehot")
+    index = {class_id: i for i, class_id in enumerate(codec.class_ids.tolist())}
+    chair, saw = codec.code_vectors(scale=4.0)[[index[3], index[8]]]
+    last = codec.level_slices[-1]
+    blend = 0.6 * chair + 0.4 * saw
+    blend[last] = 0.4 * chair[last] + 0.6 * saw[last]
+    assert codec.decode(blend[None], channel_dim=-1).class_ids.tolist() == [5]  # table
+
+    def boundary_opinion(features):  # a decoder that has seen such pixels: chair or saw, mostly chair
+        scores = torch.full((features.shape[0], codec.num_classes), math.log(0.01))
+        scores[:, index[3]], scores[:, index[8]] = math.log(0.6), math.log(0.3)
+        return scores
+
+    decoded = codec.decode(blend[None], channel_dim=-1, leaf_scorer=boundary_opinion)
+    assert decoded.class_ids.tolist() == [3]
+    # the reported log-likelihood is the chosen path's own, not the sum with the scorer's opinion
+    expected = codec.path_log_likelihood(blend[None])[0, index[3]]
+    assert decoded.log_likelihood.item() == pytest.approx(expected.item())
+
+
+def test_leaf_scorer_of_the_wrong_shape_is_rejected():
+    codec = build_codec(uneven_tree(), "binary")
+    with pytest.raises(SemanticCodecError, match=r"leaf_scorer returned shape \(4, 3\)"):
+        codec.decode(torch.zeros(codec.dim, 2, 2), leaf_scorer=lambda f: torch.zeros(f.shape[0], 3))

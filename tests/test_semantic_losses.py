@@ -217,6 +217,18 @@ def test_decoder_size_and_image_decoding():
     assert logits.shape == (classes, 5, 6)
 
 
+def test_leaf_log_probs_are_the_decoders_normalised_opinion_and_need_a_decoder():
+    loss = onehot_loss()
+    features = torch.randn(7, 4, dtype=torch.float64)
+    log_probs = loss.leaf_log_probs(features)
+    assert log_probs.shape == (7, 3) and not log_probs.requires_grad
+    assert torch.allclose(log_probs.exp().sum(-1), torch.ones(7))
+    assert torch.equal(log_probs.argmax(-1), loss.decoder(features.float()).argmax(-1))
+    flat = SemanticLoss(build_codec(small_tree(), "flat"))
+    with pytest.raises(SemanticCodecError, match="no inter-level decoder"):
+        flat.leaf_log_probs(torch.zeros(1, 3))
+
+
 def test_shape_errors_and_bad_config():
     loss = onehot_loss()
     targets = loss.codec.encode(LABELS)

@@ -24,12 +24,21 @@ computed for all leaves at once as one matrix product per chunk of pixels, and t
 prediction. The predicted node at every level is that leaf's ancestor, so the predicted path always exists
 (unlike per-level arg-max, which can pick a child of a node it did not pick).
 
+Sibling indices share code slots across subtrees, so a pixel that blends two classes A and B (every object
+boundary) can score a third class best: A's ancestors with B's sibling indices below the level where A and
+B part. `decode(..., leaf_scorer=...)` adds a second opinion per leaf, the log-probabilities of the
+inter-level decoder (`SemanticLoss.leaf_log_probs`), which is trained on whole embeddings, blends included:
+the prediction is the arg-max of the sum (a product of the two experts), still a leaf of the tree.
+Measured on the synthetic room (160x120, 100 frames, one-hot, every 5th frame): leaf mIoU 56.6 % with the
+path alone, 91.1 % with the decoder alone, 92.9 % with the sum.
+
 Label maps hold the dataset's own class ids. Id 0 is void; ids that are not leaves of the tree are treated as
 void too (ignored by the losses and metrics) and reported by ``unknown_ids``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -283,9 +292,16 @@ class SemanticCodec:
         return x @ words.T + F.logsigmoid(-x).sum(dim=-1, keepdim=True)
 
     @torch.no_grad()
-    def decode(self, embedding: Tensor, channel_dim: int = 0) -> Decoded:
+    def decode(
+        self,
+        embedding: Tensor,
+        channel_dim: int = 0,
+        leaf_scorer: Callable[[Tensor], Tensor] | None = None,  # [P, dim] -> [P, C] log-scores per leaf
+    ) -> Decoded:
         """Best tree path per pixel. `embedding` holds ``dim`` channels along `channel_dim`
-        (renders: [dim, H, W] with the default 0; per-Gaussian or channels-last: ``channel_dim=-1``)."""
+        (renders: [dim, H, W] with the default 0; per-Gaussian or channels-last: ``channel_dim=-1``).
+        `leaf_scorer`'s log-scores are added to the path log-likelihoods before the arg-max (see the module
+        docstring); `log_likelihood` stays the path's own."""
         tables = self._tables_for(embedding, "decode")
         if embedding.dim() == 0 or embedding.shape[channel_dim] != self.dim:
             raise SemanticCodecError(
@@ -298,8 +314,12 @@ class SemanticCodec:
         best = torch.empty(features.shape[0], dtype=torch.long, device=embedding.device)
         best_ll = torch.empty(features.shape[0], dtype=torch.float32, device=embedding.device)
         for start in range(0, features.shape[0], DECODE_CHUNK):
-            scores = self.path_log_likelihood(features[start : start + DECODE_CHUNK])
-            best_ll[start : start + DECODE_CHUNK], best[start : start + DECODE_CHUNK] = scores.max(dim=-1)
+            chunk = features[start : start + DECODE_CHUNK]
+            path_ll = self.path_log_likelihood(chunk)
+            scores = path_ll if leaf_scorer is None else path_ll + self._leaf_scores(leaf_scorer, chunk)
+            choice = scores.argmax(dim=-1)
+            best[start : start + DECODE_CHUNK] = choice
+            best_ll[start : start + DECODE_CHUNK] = path_ll.gather(1, choice[:, None]).squeeze(1)
         best = best.reshape(spatial)
         return Decoded(
             leaf_index=best,
@@ -308,6 +328,15 @@ class SemanticCodec:
             siblings=tables.tree_siblings[best].movedim(-1, 0),
             log_likelihood=best_ll.reshape(spatial),
         )
+
+    def _leaf_scores(self, leaf_scorer: Callable[[Tensor], Tensor], features: Tensor) -> Tensor:
+        scores = leaf_scorer(features)
+        if tuple(scores.shape) != (features.shape[0], self.num_classes):
+            raise SemanticCodecError(
+                f"decode: leaf_scorer returned shape {tuple(scores.shape)}, expected "
+                f"[{features.shape[0]}, {self.num_classes}] (one log-score per pixel and class)"
+            )
+        return scores.float()
 
     # ----- tables ------------------------------------------------------------------------------------------
     def _build_tables(self) -> _Tables:

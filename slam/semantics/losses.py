@@ -112,6 +112,13 @@ class SemanticLoss(nn.Module):
         """Parameter count of the inter-level decoder (0 without one)."""
         return 0 if self.decoder is None else self.decoder.num_params
 
+    @torch.no_grad()
+    def leaf_log_probs(self, features: Tensor) -> Tensor:  # [P, dim] -> [P, num_classes]
+        """The decoder's flat class log-probabilities (a `leaf_scorer` for ``codec.decode``)."""
+        if self.decoder is None:
+            raise SemanticCodecError(f"codec {self.codec.kind!r} has no inter-level decoder")
+        return F.log_softmax(self.decoder(features.to(self.decoder.output_layer.weight.dtype)), dim=-1)
+
     def inter_weight_at(self, iteration_in_round: int) -> float:
         """omega2 at mapping iteration `iteration_in_round` (0-based within the round)."""
         if self.decoder is None or iteration_in_round < self.config.inter_warmup:
