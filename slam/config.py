@@ -23,12 +23,14 @@ from typing import Any, Literal, TypeVar
 
 import yaml
 
+from slam.priors.config import DepthPriorConfig
 from slam.semantics import CODEC_KINDS, SemanticLossConfig
 from treegen.atomic import atomic_write_text
 from treegen.errors import TreegenError
 
 TRACKING_METHODS = ("lm", "adam")
 BACKEND_NAMES = ("auto", "torch", "cpu", "gsplat")
+MODES = ("rgbd", "mono")
 
 
 class ConfigError(TreegenError):
@@ -167,9 +169,13 @@ class KeyframeConfig:
     keyframes that overlap the current view most (SplaTAM: 24 at 60 iterations; fewer iterations here)."""
     overlap_samples: int = 1600
     """Valid-depth pixels of the current frame projected into each keyframe to measure overlap (SplaTAM)."""
+    selection: Literal["best", "random"] = "best"
+    """Which overlapping keyframes fill the window: "best" the most overlapping (deterministic, the most
+    relevant views), "random" drawn among all overlapping ones with the system's seed (SplaTAM)."""
 
     def __post_init__(self) -> None:
         _check_positive(self, "every", "overlap_samples")
+        _check_choice(self, "selection", ("best", "random"))
         if self.window < 2:
             raise ConfigError(
                 f"keyframes.window must be >= 2 (current frame and latest keyframe), got {self.window}"
@@ -202,6 +208,34 @@ class SemanticConfig:
 
 
 @dataclass(frozen=True)
+class MonoConfig:
+    """Monocular mode (paper III-C): depth from a scale-free prior instead of the sensor."""
+
+    prior: DepthPriorConfig = field(default_factory=DepthPriorConfig)
+    """Where the per-frame prior depth comes from and how image sets are formed (slam.priors)."""
+    correction: bool = True
+    """Geometric prior correction: fit each frame's prior to the depth rendered at its pose (least-squares
+    scale and shift over the visible region), then optimise scale and shift with the map. False uses the
+    prior as it comes (for ablations: what the correction buys)."""
+    visible_threshold: float = 0.99
+    """Pixels whose rendered silhouette exceeds this enter the scale-shift fit (the map sees them)."""
+    min_fit_pixels: int = 200
+    """Fewer visible pixels than this: the frame keeps the previous frame's scale and shift."""
+    regularizer_weight: float = 0.1
+    """Weight of L_reg = |lambda - lambda_0| + |tau - tau_0| in the mapping loss (the paper gives none)."""
+    scale_shift_lr: float = 1e-3
+    """Adam learning rate of every keyframe's scale and shift during mapping."""
+    initial_depth: float = 1.0
+    """Without a prior ("none"): the depth of the first frame's Gaussians and of new ones where the map has
+    nothing to say (MonoGS-style constant initialisation; the map's unit is arbitrary in monocular mode)."""
+
+    def __post_init__(self) -> None:
+        _check_unit_interval(self, "visible_threshold")
+        _check_positive(self, "min_fit_pixels", "scale_shift_lr", "initial_depth")
+        _check_non_negative(self, "regularizer_weight")
+
+
+@dataclass(frozen=True)
 class SlamConfig:
     """The whole SLAM loop. Defaults aim at <= 3 s per 160x120 frame on one CPU thread."""
 
@@ -211,6 +245,10 @@ class SlamConfig:
     prune: PruneConfig = field(default_factory=PruneConfig)
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     semantics: SemanticConfig = field(default_factory=SemanticConfig)
+    mode: Literal["rgbd", "mono"] = "rgbd"
+    """"rgbd": depth from the sensor; "mono": colour only, depth from `mono.prior` (paper III-C)."""
+    mono: MonoConfig = field(default_factory=MonoConfig)
+    """Settings of the monocular mode (ignored in rgbd mode)."""
     map_every: int = 1
     """Run a mapping round (densify, optimise, prune) on every `map_every`-th frame; tracking runs always."""
     max_gaussians: int | None = None
@@ -225,6 +263,7 @@ class SlamConfig:
     def __post_init__(self) -> None:
         _check_positive(self, "map_every")
         _check_choice(self, "backend", BACKEND_NAMES)
+        _check_choice(self, "mode", MODES)
         if self.max_gaussians is not None and self.max_gaussians < 1:
             raise ConfigError(f"max_gaussians must be >= 1 or null, got {self.max_gaussians}")
 

@@ -8,7 +8,9 @@ pixels, SSIM, MS-SSIM, depth L1 over valid ground-truth depth (the rendered dept
 the silhouette, as SplaTAM evaluates it), and mIoU over the classes present in the frame's ground truth or
 prediction (void and label ids the tree does not know are ignored); each metric is the mean over frames.
 ATE uses every processed frame: camera centres after Umeyama alignment, SE(3) for RGB-D and Sim(3) for
-monocular runs; `ate_splatam_cm` is SplaTAM's differently defined number (see `slam.metrics.ate`).
+monocular runs (`ate_scale` is the Sim(3) scale, GT metres per map unit); `ate_splatam_cm` is SplaTAM's
+differently defined number (see `slam.metrics.ate`; null in monocular mode, it has no scale). A monocular map
+has no metric unit: its depth L1 is computed on the rendered depth times `ate_scale` (null without GT poses).
 
 Keys (all floats unrounded; null where not applicable: no GT poses -> ATE null, no labels or codec none ->
 mIoU null, images smaller than the 11-pixel SSIM window -> SSIM null):
@@ -159,7 +161,7 @@ def evaluate(
     codec: SemanticCodec | None,
     *,
     every: int = 1,
-    mode: str = "rgbd",
+    mode: str | None = None,
     backend: str = "auto",
     tree: str | None = None,
     timing: dict[str, float | None] | None = None,
@@ -170,6 +172,7 @@ def evaluate(
     """
     if every < 1:
         raise ValueError(f"evaluate: every must be >= 1, got {every}")
+    mode = system.config.mode if mode is None else mode
     if mode not in MODES:
         raise ValueError(f"evaluate: mode must be one of {', '.join(MODES)}, got {mode!r}")
     processed = system.frames_processed
@@ -183,6 +186,8 @@ def evaluate(
     semantic = has_semantics(codec)
     means = _Means()
     level_count = codec.hierarchy.num_levels if semantic else 0
+    trajectory = _trajectory_metrics(system, sequence, mode)
+    depth_scale = 1.0 if mode == "rgbd" else trajectory["ate_scale"]
     evaluated = 0
     with torch.no_grad():
         for position in range(0, processed, every):
@@ -194,7 +199,7 @@ def evaluate(
                     f"frame {position} was dataset frame {expected}: not the sequence the system processed"
                 )
             rendered = render_at(system, system.history.world_to_camera[position], camera, codec, backend)
-            _score_images(means, rendered, frame)
+            _score_images(means, rendered, frame, depth_scale)
             if semantic and frame.semantics is not None:
                 _score_semantics(
                     means, rendered, ground_truth_labels(codec, frame.semantics.to(system.device))
@@ -208,7 +213,7 @@ def evaluate(
         "resolution": f"{camera.width}x{camera.height}",
         "codec": codec.kind if codec is not None else "none",
         "tree": tree,
-        **_trajectory_metrics(system, sequence, mode),
+        **trajectory,
         "depth_l1_cm": means.mean("depth_l1_cm"),
         "psnr": means.mean("psnr"),
         "psnr_splatam": means.mean("psnr_splatam"),
@@ -222,7 +227,7 @@ def evaluate(
     return metrics
 
 
-def _score_images(means: _Means, rendered: FrameRender, frame: Frame) -> None:
+def _score_images(means: _Means, rendered: FrameRender, frame: Frame, depth_scale: float | None) -> None:
     color = frame.color.to(rendered.color)
     depth = frame.depth.to(rendered.depth)
     means.add("psnr", float(psnr(rendered.color, color)))
@@ -230,7 +235,8 @@ def _score_images(means: _Means, rendered: FrameRender, frame: Frame) -> None:
     if min(color.shape[-2:]) >= SSIM_WINDOW:
         means.add("ssim", float(ssim(rendered.color, color)))
         means.add("ms_ssim", float(ms_ssim(rendered.color, color)))
-    means.add("depth_l1_cm", float(depth_l1_cm(rendered.depth, depth)))  # NaN (skipped) without valid depth
+    if depth_scale is not None:  # NaN (skipped) without valid depth
+        means.add("depth_l1_cm", float(depth_l1_cm(depth_scale * rendered.depth, depth)))
 
 
 def _score_semantics(means: _Means, rendered: FrameRender, gt: GroundTruthLabels) -> None:
@@ -258,6 +264,8 @@ def _trajectory_metrics(system: SlamSystem, sequence: FrameSource, mode: str) ->
         log.warning("ATE not computed: %s", exc)
         return out
     out.update(ate_rmse_cm=100.0 * result.rmse_m, ate_mean_cm=100.0 * result.mean_m, ate_scale=result.scale)
+    if mode == "mono":
+        return out
     try:
         out["ate_splatam_cm"] = 100.0 * ate_splatam(estimate, gt)
     except AlignmentError as exc:

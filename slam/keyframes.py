@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from slam.priors import ScaleShift
 from slam.render import Camera
 from slam.semantics import SemanticTargets
 
@@ -24,9 +25,18 @@ class Keyframe:
 
     frame_index: int  # the dataset's frame index
     color: Tensor  # [3, H, W]
-    depth: Tensor  # [1, H, W] metres, 0 = invalid
+    depth: Tensor  # [1, H, W] target depth in the map's unit (RGB-D: metres), 0 = invalid
     targets: SemanticTargets | None  # encoded labels, None without labels or semantics
     world_to_camera: Tensor  # [4, 4] float64, the estimate when the frame was tracked
+    prior: Tensor | None = None  # [1, H, W] monocular: the raw depth prior that `scale_shift` aligns
+    scale_shift: ScaleShift | None = None  # monocular with correction: optimised with the map
+    depth_supervised: bool = True  # False: `depth` only places Gaussians (monocular without a prior)
+
+    def refresh_depth(self) -> None:
+        """Re-derive `depth` from the prior after mapping moved its scale and shift."""
+        if self.scale_shift is not None and self.prior is not None:
+            with torch.no_grad():
+                self.depth = self.scale_shift(self.prior)
 
 
 def sample_points(
@@ -70,14 +80,22 @@ def select_keyframes(
     points: Tensor,  # [M, 3] world points sampled from the current frame
     camera: Camera,
     window: int,
+    selection: str = "best",
+    generator: torch.Generator | None = None,
 ) -> list[int]:
-    """Indices into `keyframes` of the latest keyframe and the `window - 2` others overlapping most
-    (overlap > 0 only), best first after the latest. The caller adds the current frame."""
+    """Indices into `keyframes` of the latest keyframe and `window - 2` others that overlap the current
+    frame (overlap > 0 only): "best" the most overlapping, best first; "random" drawn uniformly among the
+    overlapping ones with `generator` (SplaTAM). The caller adds the current frame."""
     if not keyframes:
         return []
     latest = len(keyframes) - 1
     scored = [
         (overlap_fraction(points, kf.world_to_camera, camera), i) for i, kf in enumerate(keyframes[:-1])
     ]
-    best = sorted((s for s in scored if s[0] > 0.0), key=lambda s: (-s[0], -s[1]))[: max(window - 2, 0)]
+    overlapping = [s for s in scored if s[0] > 0.0]
+    count = max(window - 2, 0)
+    if selection == "random":
+        order = torch.randperm(len(overlapping), generator=generator).tolist()
+        return [latest, *(overlapping[k][1] for k in order[:count])]
+    best = sorted(overlapping, key=lambda s: (-s[0], -s[1]))[:count]
     return [latest, *(i for _, i in best)]

@@ -8,6 +8,8 @@ A round, with the poses fixed:
    plus the current frame: L = w3 mean_M |D - D_gt| + w4 (0.8 mean |C - C_gt| + 0.2 (1 - SSIM)) + w5 L_sem,
    M = valid GT depth, with colour, depth and semantic channels from ONE render pass; L_sem's omega schedule
    follows the iteration within the round;
+   In monocular mode with prior correction the depth target is the keyframe's lambda D_hat + tau, with
+   lambda and tau optimised too, and + w_reg (|lambda - lambda_0| + |tau - tau_0|) joins the loss;
 3. prune (`prune`): Gaussians with opacity below `prune.min_opacity` or a radius above
    `prune.max_radius_fraction` of the scene radius.
 A non-finite loss raises `MappingDivergedError` before the step is applied, so the map stays finite.
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from slam.config import DensifyConfig, MappingConfig, PruneConfig
+from slam.config import DensifyConfig, MappingConfig, MonoConfig, PruneConfig
 from slam.gaussians import GaussianMap, gaussians_from_pixels
 from slam.keyframes import Keyframe
 from slam.metrics.image import ssim
@@ -80,17 +82,22 @@ def mapping_loss(
     semantic_weight: float,
     iteration_in_round: int,
     backend: str,
+    prior_regularizer_weight: float = 0.0,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     semantics = semantic_loss is not None and view.targets is not None
     out = gmap.render(camera, view.world_to_camera, semantics=semantics, backend=backend)
-    valid = view.depth[0] > 0
-    depth_term = (
-        (out.depth[0] - view.depth[0]).abs()[valid].mean() if bool(valid.any()) else out.depth.sum() * 0
-    )
+    # Monocular with correction: the prior's scale and shift are optimised with the map (paper III-C).
+    target = view.depth if view.scale_shift is None else view.scale_shift(view.prior)
+    valid = (target[0] > 0) & view.depth_supervised
+    depth_term = (out.depth[0] - target[0]).abs()[valid].mean() if bool(valid.any()) else out.depth.sum() * 0
     l1 = (out.color - view.color).abs().mean()
     color_term = (1.0 - config.ssim_weight) * l1 + config.ssim_weight * (1.0 - ssim(out.color, view.color))
     total = config.depth_weight * depth_term + config.color_weight * color_term
     parts = {"depth": depth_term.detach(), "color": color_term.detach()}
+    if view.scale_shift is not None:
+        regularizer = view.scale_shift.regularizer()
+        total = total + prior_regularizer_weight * regularizer
+        parts["prior_reg"] = regularizer.detach()
     if semantics:
         sem, sem_parts = semantic_loss(out.features, view.targets, iteration_in_round=iteration_in_round)
         total = total + semantic_weight * sem
@@ -112,16 +119,25 @@ def optimize_map(
     decoder_optimizer: torch.optim.Optimizer | None,
     frame_index: int,
     backend: str,
+    prior: MonoConfig | None = None,
 ) -> MappingStats:
-    """`iterations` Adam steps on the map, each on a random view of `views`."""
+    """`iterations` Adam steps on the map, each on a random view of `views`; with `prior` (monocular), the
+    views' prior scales and shifts are optimised too (Adam state per round) and their depths refreshed."""
     started = time.perf_counter()
     sums: dict[str, float] = {}
+    aligned = [view for view in views if view.scale_shift is not None]
+    prior_optimizer = None
+    if prior is not None and aligned:
+        parameters = [p for view in aligned for p in view.scale_shift.parameters()]
+        prior_optimizer = torch.optim.Adam(parameters, lr=prior.scale_shift_lr)
+    regularizer_weight = 0.0 if prior is None else prior.regularizer_weight
     for iteration in range(iterations):
         pick = int(torch.randint(len(views), (1,), generator=generator))
         view = views[pick]
         loss, parts = mapping_loss(
-            gmap, view, camera, config, semantic_loss, semantic_weight, iteration, backend
-        )
+            gmap, view, camera, config, semantic_loss, semantic_weight, iteration, backend,
+            prior_regularizer_weight=regularizer_weight,
+        )  # fmt: skip
         if not torch.isfinite(loss):
             terms = ", ".join(f"{k}={float(v):.4g}" for k, v in parts.items())
             raise MappingDivergedError(
@@ -129,14 +145,18 @@ def optimize_map(
                 f"(view of frame {view.frame_index}): loss is {float(loss.detach())} ({terms})"
             )
         gmap.zero_grad()
-        if decoder_optimizer is not None:
-            decoder_optimizer.zero_grad(set_to_none=True)
+        for optimizer in (decoder_optimizer, prior_optimizer):
+            if optimizer is not None:
+                optimizer.zero_grad(set_to_none=True)
         loss.backward()
         gmap.step()
-        if decoder_optimizer is not None:
-            decoder_optimizer.step()
+        for optimizer in (decoder_optimizer, prior_optimizer):
+            if optimizer is not None:
+                optimizer.step()
         for key, value in parts.items():
             sums[key] = sums.get(key, 0.0) + float(value)
+    for view in aligned:
+        view.refresh_depth()
     losses = {key: value / max(iterations, 1) for key, value in sums.items()}
     return MappingStats(iterations=iterations, seconds=time.perf_counter() - started, losses=losses)
 

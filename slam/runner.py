@@ -34,6 +34,7 @@ from slam.data import Sequence, open_sequence, parse_frames, parse_resolution
 from slam.evaluation import evaluate
 from slam.export.ply import write_ply
 from slam.metrics.trajectory import write_tum
+from slam.priors import open_depth_prior
 from slam.resources import configs_dir, preset_names
 from slam.semantics import SemanticCodec, build_codec
 from slam.synth import SynthConfig, write_scene
@@ -224,7 +225,11 @@ def execute_run(
     sequence = open_sequence(settings.data, settings.format, settings.resolution, settings.frames)
     settings = replace(settings, data=Path(settings.data).resolve(), format=sequence.format)
     codec = _build_codec(config.semantics.codec, settings.tree)
-    system = SlamSystem(config, sequence.camera, codec)
+    prior = None
+    if config.mode == "mono":
+        prior = open_depth_prior(config.mono.prior, sequence, seed=config.seed, device=config.device)
+        log.info("monocular run, depth prior: %s", prior.describe())
+    system = SlamSystem(config, sequence.camera, codec, depth_prior=prior)
     timing = RunTiming()
     if state is not None:
         _check_resumable(state, config, settings, sequence)
@@ -446,7 +451,7 @@ def _write_outputs(
     write_ply(out / "map.ply", system.map, codec.kind)
     backend = system.config.backend
     metrics = evaluate(
-        system, sequence, codec, every=settings.eval_every, mode="rgbd", backend=backend,
+        system, sequence, codec, every=settings.eval_every, backend=backend,
         tree=None if codec.kind == "none" else str(settings.tree), timing=timing.summary(),
     )  # fmt: skip
     positions = default_render_frames(system.frames_processed)

@@ -1,5 +1,8 @@
 """The SLAM loop: track every frame, map every `map_every`-th, keep keyframes, checkpoint exactly.
 
+RGB-D (`mode: rgbd`) reads depth from the sensor; monocular (`mode: mono`) takes it from a depth prior
+(`SlamSystem(..., depth_prior=open_depth_prior(...))`) aligned to the map as slam.mono describes.
+
     system = SlamSystem(SlamConfig(), camera, codec)      # codec None: no semantics
     trajectory = system.run(sequence)                      # or: for frame in sequence: system.process(frame)
     torch.save(system.state_dict(), "ckpt.pt")            # ... later, in a fresh process:
@@ -18,7 +21,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -31,7 +34,9 @@ from slam.gaussians import GaussianMap, LearningRates
 from slam.keyframes import Keyframe, sample_points, select_keyframes
 from slam.mapping import MappingStats, densify, optimize_map, prune
 from slam.metrics.trajectory import Trajectory
+from slam.mono import Alignment, align_prior, aligned_depth, placeholder_depth, scale_shift_module
 from slam.pose import constant_velocity, invert_pose
+from slam.priors import DepthPrior, ScaleShift
 from slam.render import Camera, resolve_backend
 from slam.semantics import SemanticCodec, SemanticLoss, SemanticTargets
 from slam.tracking import FrozenMap, TrackingResult, TrackingTarget, track
@@ -85,12 +90,24 @@ class _History:
 class SlamSystem:
     """RGB-D semantic Gaussian-splatting SLAM for one camera."""
 
-    def __init__(self, config: SlamConfig, camera: Camera, codec: SemanticCodec | None = None) -> None:
+    def __init__(
+        self,
+        config: SlamConfig,
+        camera: Camera,
+        codec: SemanticCodec | None = None,
+        depth_prior: DepthPrior | None = None,
+    ) -> None:
         if codec is not None and codec.kind != config.semantics.codec:
             raise SlamError(
                 f"the codec is {codec.kind!r} but config.semantics.codec is {config.semantics.codec!r}"
             )
+        self.mono = config.mode == "mono"
+        if depth_prior is not None and not self.mono:
+            raise SlamError("a depth prior was given but config.mode is 'rgbd' (sensor depth)")
         self.config = config
+        self.depth_prior = depth_prior  # monocular; None is enough to evaluate or render a restored map
+        # Monocular: the scale and shift of the last aligned prior, kept when a frame cannot be aligned.
+        self.last_alignment = (1.0, 0.0)
         self.camera = camera
         self.device = torch.device(config.device)
         self.backend = resolve_backend(config.backend, self.device)
@@ -160,9 +177,14 @@ class SlamSystem:
                 torch.eye(4, dtype=torch.float64) if frame.pose is None else invert_pose(frame.pose.double())
             )
         else:
-            tracking = self._track(view)
+            initial = self._predicted_pose()
+            if self.mono:
+                self._set_monocular_depth(view, initial, final=False)
+            tracking = self._track(view, initial)
             w2c = tracking.world_to_camera
         view.world_to_camera = w2c
+        if self.mono and not first:
+            self._set_monocular_depth(view, w2c, final=True)
         added = pruned = 0
         mapping = None
         if first or self.frames_processed % self.config.map_every == 0:
@@ -181,19 +203,19 @@ class SlamSystem:
             seconds=time.perf_counter() - started, keyframe=is_keyframe,
         )  # fmt: skip
 
-    def _track(self, view: Keyframe) -> TrackingResult:
+    def _predicted_pose(self) -> Tensor:  # [4, 4] world-to-camera of the constant-velocity model
         previous = invert_pose(self.history.world_to_camera[-1])
         before = invert_pose(self.history.world_to_camera[-2]) if self.frames_processed >= 2 else None
-        initial = invert_pose(constant_velocity(previous, before))
+        return invert_pose(constant_velocity(previous, before))
+
+    def _track(self, view: Keyframe, initial: Tensor) -> TrackingResult:
         target = TrackingTarget(view.color, view.depth)
+        config = self.config.tracking
+        if not view.depth_supervised:
+            config = replace(config, depth_weight=0.0)
         try:
             result = track(
-                FrozenMap.from_params(self.map.params),
-                target,
-                self.camera,
-                initial,
-                self.config.tracking,
-                self.backend,
+                FrozenMap.from_params(self.map.params), target, self.camera, initial, config, self.backend
             )
         except FloatingPointError as exc:
             raise SlamError(f"tracking diverged at frame {view.frame_index}: {exc}") from None
@@ -220,13 +242,17 @@ class SlamSystem:
                 config.keyframes.overlap_samples,
                 self.generator,
             )
-            chosen = select_keyframes(self.keyframes, points, self.camera, config.keyframes.window)
+            chosen = select_keyframes(
+                self.keyframes, points, self.camera, config.keyframes.window,
+                config.keyframes.selection, self.generator,
+            )  # fmt: skip
             views += [self.keyframes[i] for i in chosen]
         iterations = config.mapping.first_frame_iterations if first else config.mapping.iterations
         stats = optimize_map(
             self.map, views, self.camera, config.mapping, iterations, self.generator,
             semantic_loss=self.semantic_loss, semantic_weight=config.semantics.weight,
             decoder_optimizer=self.decoder_optimizer, frame_index=view.frame_index, backend=self.backend,
+            prior=config.mono if self.mono else None,
         )  # fmt: skip
         pruned += prune(self.map, config.prune, self.scene_radius)
         return added, pruned, stats
@@ -234,7 +260,10 @@ class SlamSystem:
     # ----- inputs ------------------------------------------------------------------------------------------
     def _prepare(self, frame: Frame) -> Keyframe:
         expected = (self.camera.height, self.camera.width)
-        for name, tensor, channels in (("color", frame.color, 3), ("depth", frame.depth, 1)):
+        images = [("color", frame.color, 3)]
+        if not self.mono:  # monocular frames may carry no depth, or GT depth for metrics only
+            images.append(("depth", frame.depth, 1))
+        for name, tensor, channels in images:
             if tuple(tensor.shape) != (channels, *expected):
                 raise SlamError(
                     f"frame {frame.index}: {name} has shape {list(tensor.shape)}, expected "
@@ -245,15 +274,62 @@ class SlamSystem:
                 f"frame {frame.index}: labels have shape {list(frame.semantics.shape)}, "
                 f"expected {list(expected)}"
             )
-        depth = frame.depth.to(self.device, torch.float32)
-        if not bool((depth > 0).any()):
-            raise SlamError(f"frame {frame.index}: the depth image has no valid pixel")
         color = frame.color.to(self.device, torch.float32)
-        if not (bool(torch.isfinite(color).all()) and bool(torch.isfinite(depth).all())):
-            raise SlamError(f"frame {frame.index}: colour or depth contains NaN or infinite values")
-        return Keyframe(
-            int(frame.index), color, depth, self._targets(frame), torch.eye(4, dtype=torch.float64)
-        )
+        if not bool(torch.isfinite(color).all()):
+            raise SlamError(f"frame {frame.index}: colour contains NaN or infinite values")
+        view = Keyframe(
+            int(frame.index), color, torch.zeros(1, *expected, device=self.device), self._targets(frame),
+            torch.eye(4, dtype=torch.float64),
+        )  # fmt: skip
+        if not self.mono:
+            view.depth = frame.depth.to(self.device, torch.float32)
+            if not bool((view.depth > 0).any()):
+                raise SlamError(f"frame {frame.index}: the depth image has no valid pixel")
+            if not bool(torch.isfinite(view.depth).all()):
+                raise SlamError(f"frame {frame.index}: depth contains NaN or infinite values")
+        else:
+            self._attach_prior(view, frame)
+        return view
+
+    def _attach_prior(self, view: Keyframe, frame: Frame) -> None:
+        """Monocular: the frame's raw prior; the first frame's depth is the prior itself (it fixes the
+        map's scale) or, without a prior, the constant initial depth."""
+        if self.depth_prior is None:
+            raise SlamError(
+                f"frame {frame.index}: monocular mode needs a depth prior to process frames "
+                "(slam.priors.open_depth_prior; source 'none' for no prior)"
+            )
+        shape = (self.camera.height, self.camera.width)
+        prior = self.depth_prior.depth(self.frames_processed, frame)
+        if prior is None:
+            view.depth_supervised = False
+            view.depth = placeholder_depth(None, None, shape, self.config.mono.initial_depth, self.device)
+            return
+        view.prior = prior.to(self.device, torch.float32)
+        view.depth = view.prior
+        if self.config.mono.correction and self.frames_processed == 0:
+            view.scale_shift = scale_shift_module(Alignment(1.0, 0.0, fitted=True), self.device)
+
+    def _set_monocular_depth(self, view: Keyframe, world_to_camera: Tensor, *, final: bool) -> None:
+        """Monocular target depth at a pose: the prior aligned to the map there (with `correction`) or the
+        map's placeholder depth (no prior); `final` (the tracked pose) also starts the frame's ScaleShift."""
+        mono = self.config.mono
+        if view.prior is not None and not mono.correction:
+            return  # the raw prior, as set by _attach_prior
+        with torch.no_grad():
+            image, silhouette = FrozenMap.from_params(self.map.params).render(
+                world_to_camera, self.camera, self.backend
+            )
+        rendered = image[3:4]
+        if view.prior is None:
+            shape = (self.camera.height, self.camera.width)
+            view.depth = placeholder_depth(rendered, silhouette, shape, mono.initial_depth, self.device)
+            return
+        alignment = align_prior(view.prior, rendered, silhouette, mono, self.last_alignment, view.frame_index)
+        view.depth = aligned_depth(view.prior, alignment)
+        if final:
+            self.last_alignment = (alignment.scale, alignment.shift)
+            view.scale_shift = scale_shift_module(alignment, self.device)
 
     def _targets(self, frame: Frame) -> SemanticTargets | None:
         if self.codec is None or frame.semantics is None:
@@ -299,6 +375,7 @@ class SlamSystem:
             # The semantic loss subsamples pixels with torch's global generator.
             "torch_rng": torch.random.get_rng_state(),
             "reported_unknown_ids": sorted(self.reported_unknown_ids),
+            "last_alignment": list(self.last_alignment),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -327,24 +404,36 @@ class SlamSystem:
         self.generator.set_state(state["generator"])
         torch.random.set_rng_state(state["torch_rng"])
         self.reported_unknown_ids = set(state["reported_unknown_ids"])
+        self.last_alignment = tuple(float(v) for v in state.get("last_alignment", (1.0, 0.0)))
 
 
 def _keyframe_state(kf: Keyframe) -> dict:
     return {
         "frame_index": kf.frame_index, "color": kf.color.cpu(), "depth": kf.depth.cpu(),
         "targets": None if kf.targets is None else asdict(kf.targets), "world_to_camera": kf.world_to_camera,
+        "prior": None if kf.prior is None else kf.prior.cpu(),
+        "scale_shift": None if kf.scale_shift is None else {
+            k: v.detach().cpu().clone() for k, v in kf.scale_shift.state_dict().items()
+        },
+        "depth_supervised": kf.depth_supervised,
     }  # fmt: skip
 
 
 def _keyframe_from_state(state: dict, device: torch.device) -> Keyframe:
     targets = state["targets"]
-    return Keyframe(
+    keyframe = Keyframe(
         frame_index=int(state["frame_index"]),
         color=state["color"].to(device),
         depth=state["depth"].to(device),
         targets=None if targets is None else SemanticTargets(**{k: v.to(device) for k, v in targets.items()}),
         world_to_camera=state["world_to_camera"].double(),
+        prior=None if state.get("prior") is None else state["prior"].to(device),
+        depth_supervised=bool(state.get("depth_supervised", True)),
     )
+    if state.get("scale_shift") is not None:
+        keyframe.scale_shift = ScaleShift(1.0, 0.0).to(device)
+        keyframe.scale_shift.load_state_dict(state["scale_shift"])
+    return keyframe
 
 
 def progress_text(result: FrameResult) -> str:

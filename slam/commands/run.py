@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from slam.config import BACKEND_NAMES, SlamConfig, override
+from slam.config import BACKEND_NAMES, MODES, SlamConfig, override
 from slam.data import FORMAT_NAMES, detect_format, open_sequence, parse_resolution
 from slam.runner import (
     CONFIG,
@@ -26,9 +26,10 @@ from slam.semantics import CODEC_KINDS
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "run",
-        help="run RGB-D semantic SLAM on a sequence and write trajectory, map, renders and metrics",
+        help="run RGB-D or monocular semantic SLAM on a sequence; write trajectory, map, renders, metrics",
         description=(
-            "Track and map an RGB-D sequence with semantic Gaussians. Without --data the synthetic room is "
+            "Track and map an RGB-D (or, with --mode mono, a colour-only) sequence with semantic Gaussians. "
+            "Without --data the synthetic room is "
             "generated into OUT/scene/ and processed. OUT receives trajectory.txt (TUM), map.ply (3DGS "
             "layout plus the semantic embedding), metrics.json (written last: it marks a finished run), "
             "config.yaml "
@@ -78,6 +79,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--max-gaussians", type=int, default=None, metavar="N", help="upper bound on the map size"
     )
+    parser.add_argument(
+        "--mode", choices=MODES, default=None,
+        help="rgbd: sensor depth; mono: colour only, depth from --depth-prior (default: preset, rgbd)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--depth-prior", default=None, metavar="SOURCE",
+        help="mono: none (constant-depth start), simulated (distorted GT depth, for benchmarks), dir:PATH "
+        "(pre-computed depth maps, one per frame) or dust3r (a local checkpoint, see README); default none",
+    )  # fmt: skip
     parser.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
     )
@@ -149,4 +159,8 @@ def _config_changes(args: argparse.Namespace) -> dict[str, Any]:
     }
     if args.codec is not None:
         changes["semantics"] = {"codec": args.codec}
+    if args.mode is not None:
+        changes["mode"] = args.mode
+    if args.depth_prior is not None:
+        changes["mono"] = {"prior": {"source": args.depth_prior}}
     return changes
