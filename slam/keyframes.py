@@ -2,9 +2,9 @@
 
 Overlap of keyframe k with the current frame: sample valid-depth pixels of the current frame, back-project
 them with the current pose estimate, project them into keyframe k with its pose, and count the fraction that
-lands inside k's image in front of its camera. The round uses the current frame, the latest keyframe and the
-`window - 2` keyframes of largest overlap (SplaTAM draws randomly among all overlapping keyframes instead;
-taking the best ones is deterministic and, with a short window, keeps the most relevant views).
+lands inside k's image in front of its camera. The round uses the current frame, the latest keyframe and
+`window - 2` keyframes drawn at random among those that overlap (SplaTAM; `keyframes.selection: random`, the
+default) or the ones of largest overlap ("best"; measured worse, see KeyframeConfig.selection).
 """
 
 from __future__ import annotations
