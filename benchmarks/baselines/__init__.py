@@ -1,0 +1,1 @@
+"""Classical baselines the benchmarks compare our SLAM against (optional dependencies, imported lazily)."""
