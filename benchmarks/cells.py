@@ -22,7 +22,6 @@ codec sizes) go to the same file with their own "kind" through `CellRunner.recor
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import sys
 import time
@@ -74,14 +73,6 @@ class CellSkipped(Exception):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
-
-
-def mono_available() -> bool:
-    """Whether this build's SlamConfig has the monocular `mode` field."""
-    return "mode" in {f.name for f in dataclasses.fields(SlamConfig)}
-
-
-MONO_UNAVAILABLE = "monocular mode not available in this build"
 
 
 @dataclass(frozen=True)
@@ -137,9 +128,6 @@ class Cell:
         if not self.name or "/" in self.name or self.name.startswith("."):
             raise ValueError(f"cell name {self.name!r} must be a plain folder name")
 
-    def needs_mono(self) -> bool:
-        return self.overrides.get("mode") == "mono"
-
 
 def synthetic_cell(
     scene: SynthScene,
@@ -156,6 +144,15 @@ def synthetic_cell(
     return Cell(
         name, SYNTHETIC_PRESET, scene=scene, resolution=scene.resolution, tree=tree, overrides=changes
     )
+
+
+def mono_overrides(correction: bool = True, source: str = "simulated") -> dict[str, Any]:
+    """SlamConfig overrides of a monocular run with a depth prior (scale/shift correction on or off)."""
+    return {"mode": "mono", "mono": {"prior": {"source": source}, "correction": correction}}
+
+
+def mono_tag(correction: bool) -> str:
+    return "mono-corrected" if correction else "mono-uncorrected"
 
 
 def dataset_cell(
@@ -218,8 +215,6 @@ class CellRunner:
 
     def resolve(self, cell: Cell) -> tuple[SlamConfig, RunSettings]:
         """The config and settings the cell runs with (the scene is generated if needed)."""
-        if cell.needs_mono() and not mono_available():
-            raise CellSkipped(MONO_UNAVAILABLE)
         config, section = load_run_config(resolve_preset(cell.preset))
         config = override(config, cell.overrides)
         if cell.scene is not None:

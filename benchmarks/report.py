@@ -43,14 +43,14 @@ from typing import Any
 import torch
 
 from benchmarks.cells import (
-    MONO_UNAVAILABLE,
     Cell,
     CellResult,
     CellRunner,
     CellSkipped,
     SynthScene,
     dataset_cell,
-    mono_available,
+    mono_overrides,
+    mono_tag,
     synthetic_cell,
 )
 from benchmarks.machine import caption, short_commit
@@ -813,15 +813,11 @@ def _open3d_rows(ctx: Context, section: Section) -> list[list[str]]:
 
 
 def mono_cell(plan: Plan, correction: bool) -> Cell:
-    overrides = {"mode": "mono", "mono": {"prior": {"source": "simulated"}, "correction": correction}}
-    tag = "mono-corrected" if correction else "mono-uncorrected"
-    return synthetic_cell(synth_scene(plan, 0, plan.mono_frames), "none", tag=tag, overrides=overrides)
+    scene = synth_scene(plan, 0, plan.mono_frames)
+    return synthetic_cell(scene, "onehot", tag=mono_tag(correction), overrides=mono_overrides(correction))
 
 
 def _mono_rows(ctx: Context, section: Section) -> list[list[str]]:
-    if not mono_available():
-        section.notes.append(f"Monocular rows: {MONO_UNAVAILABLE}; skipped.")
-        return []
     rows = []
     for correction in (True, False):
         result = ctx.run(mono_cell(ctx.plan, correction), section)

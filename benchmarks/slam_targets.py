@@ -15,11 +15,19 @@ Targets (name: what is measured; every run is a cell of `benchmarks.cells`, so a
 - budgets: s/frame, single thread: 160x120 <= 3 (the synthetic run), 7-Scenes 320x240 <= 20 (frames 0-19),
   Replica 600x340 <= 100 (the room0 run). TUM: no TUM sequence in the data folder (skipped).
 - max_gaussians: a 5-frame synthetic run with max_gaussians 5000: final Gaussians <= 5000.
+Monocular targets (issue 5; `simulated` depth prior, one-hot, 160x120):
+- mono_synthetic: our synthetic room, 100 frames: ATE RMSE after Sim(3) <= 3 cm, PSNR >= 25 dB, leaf mIoU
+  >= 75 %, median s/frame <= 3.
+- mono_uncorrected: the same run with the scale/shift correction off; its ATE must exceed the corrected
+  run's (what the correction buys); ATE, PSNR and mIoU are reported.
+- mono_seven_scenes: 7-Scenes redkitchen frames 0-199: ATE (Sim(3)) and PSNR reported, next to the paper's
+  TUM monocular numbers for orientation (fr1/desk 6.20 cm / 21.91 dB, fr2/xyz 3.22 cm / 24.67 dB).
 
 stdout: one JSON object {"targets": [...], "machine", "commit", "date", "threads"}, then a table
 target | measured | threshold | verdict. The JSON also goes to OUT/targets.json and each check to
 OUT/results.jsonl ("kind": "target"). A target whose data or optional baseline is absent is SKIP with the
-reason. Exit status 0 whatever the verdicts (they are recorded); 2 for bad arguments, 130 on Ctrl-C.
+reason; a number with no threshold is INFO. Exit status 0 whatever the verdicts (they are recorded); 2 for
+bad arguments, 130 on Ctrl-C.
 """
 
 # ruff: noqa: E402  (the thread setting must precede the imports that load torch)
@@ -47,6 +55,8 @@ from benchmarks.cells import (
     CellSkipped,
     SynthScene,
     dataset_cell,
+    mono_overrides,
+    mono_tag,
     synthetic_cell,
 )
 from benchmarks.report import open3d_baseline
@@ -60,6 +70,7 @@ COMPARISONS: dict[str, Callable[[float, float], bool]] = {
     "<=": operator.le,
     ">=": operator.ge,
     "<": operator.lt,
+    ">": operator.gt,
 }
 
 
@@ -74,6 +85,8 @@ class TargetPlan:
     seven_budget: tuple[tuple[int, int], str]
     cap_scene: SynthScene
     cap: int
+    mono: SynthScene
+    mono_seven_scenes: tuple[tuple[int, int], str]
 
 
 PLANS = {
@@ -85,6 +98,8 @@ PLANS = {
         seven_budget=((320, 240), "0:20"),
         cap_scene=SynthScene(0, 5, (160, 120)),
         cap=5000,
+        mono=SynthScene(0, 100, (160, 120)),
+        mono_seven_scenes=((160, 120), "0:200"),
     ),
     "tiny": TargetPlan(
         synthetic=SynthScene(0, 3, (64, 48)),
@@ -94,6 +109,8 @@ PLANS = {
         seven_budget=((64, 48), "0:3"),
         cap_scene=SynthScene(0, 2, (64, 48)),
         cap=500,
+        mono=SynthScene(0, 3, (64, 48)),
+        mono_seven_scenes=((64, 48), "0:3"),
     ),
 }
 
@@ -129,6 +146,11 @@ class Check:
     def skipped(cls, target: str, quantity: str, comparison: str, threshold: float, reason: str) -> Check:
         return cls(target, quantity, None, comparison, threshold, "SKIP", reason)
 
+    @classmethod
+    def reported(cls, target: str, quantity: str, measured: float | None, detail: str = "") -> Check:
+        """A number the issue asks to report, with no threshold."""
+        return cls(target, quantity, measured, "", 0.0, "INFO", detail)
+
 
 def synthetic_target_cell(plan: TargetPlan) -> Cell:
     return synthetic_cell(plan.synthetic, "onehot")
@@ -145,6 +167,18 @@ def memory_cell(plan: TargetPlan, codec: str) -> Cell:
 
 def seven_scenes_cell(resolution: tuple[int, int], frames: str) -> Cell:
     return dataset_cell("7scenes-redkitchen", "7scenes", resolution, frames, "none")
+
+
+def mono_synthetic_cell(plan: TargetPlan, correction: bool) -> Cell:
+    return synthetic_cell(plan.mono, "onehot", tag=mono_tag(correction), overrides=mono_overrides(correction))
+
+
+def mono_seven_scenes_cell(plan: TargetPlan) -> Cell:
+    resolution, frames = plan.mono_seven_scenes
+    return dataset_cell(
+        "7scenes-redkitchen", "7scenes", resolution, frames, "none", tag=mono_tag(True),
+        overrides=mono_overrides(True),
+    )  # fmt: skip
 
 
 class Targets:
@@ -267,6 +301,46 @@ class Targets:
             Check.of("max_gaussians", f"final Gaussians (cap {cap})", m.get("gaussians"), "<=", float(cap))
         ]
 
+    def mono_synthetic(self) -> list[Check]:
+        result = self.result(mono_synthetic_cell(self.plan, correction=True))
+        m, b = result.metrics, result.breakdown
+        detail = (
+            f"Sim(3) scale {_num(m.get('ate_scale'))}; tracking {_num(m.get('tracking_ms_per_iter'), 1)} "
+            f"ms/iter x {_num(b.get('tracking_iters_per_frame'), 1)}, mapping "
+            f"{_num(m.get('mapping_ms_per_iter'), 1)} ms/iter x {_num(b.get('mapping_iters_per_frame'), 1)}"
+        )
+        return [
+            Check.of("mono_synthetic", "ATE RMSE cm (Sim(3))", m.get("ate_rmse_cm"), "<=", 3.0, detail),
+            Check.of("mono_synthetic", "PSNR dB", m.get("psnr"), ">=", 25.0),
+            Check.of("mono_synthetic", "leaf mIoU %", m.get("miou"), ">=", 75.0),
+            Check.of("mono_synthetic", "median s/frame", m.get("s_per_frame"), "<=", 3.0),
+            Check.reported("mono_synthetic", "depth L1 cm (x Sim(3) scale)", m.get("depth_l1_cm")),
+        ]
+
+    def mono_uncorrected(self) -> list[Check]:
+        corrected = self.result(mono_synthetic_cell(self.plan, correction=True)).metrics
+        raw = self.result(mono_synthetic_cell(self.plan, correction=False)).metrics
+        detail = f"corrected {_num(corrected.get('ate_rmse_cm'))} cm"
+        return [
+            Check.of(
+                "mono_uncorrected", "ATE RMSE cm without correction vs with", raw.get("ate_rmse_cm"), ">",
+                corrected.get("ate_rmse_cm") or 0.0, detail,
+            ),  # fmt: skip
+            Check.reported("mono_uncorrected", "PSNR dB", raw.get("psnr")),
+            Check.reported("mono_uncorrected", "leaf mIoU %", raw.get("miou")),
+            Check.reported("mono_uncorrected", "Gaussians", raw.get("gaussians")),
+        ]
+
+    def mono_seven_scenes(self) -> list[Check]:
+        m = self.result(mono_seven_scenes_cell(self.plan)).metrics
+        paper = "paper, TUM mono: fr1/desk 6.20 cm, 21.91 dB; fr2/xyz 3.22 cm, 24.67 dB"
+        where = f"{m['frames']} frames at {m['resolution']}"
+        return [
+            Check.reported("mono_seven_scenes", "ATE RMSE cm (Sim(3))", m.get("ate_rmse_cm"), where),
+            Check.reported("mono_seven_scenes", "PSNR dB", m.get("psnr"), paper),
+            Check.reported("mono_seven_scenes", "median s/frame", m.get("s_per_frame")),
+        ]
+
 
 TARGET_NAMES = (
     "synthetic",
@@ -277,6 +351,9 @@ TARGET_NAMES = (
     "mapping",
     "budgets",
     "max_gaussians",
+    "mono_synthetic",
+    "mono_uncorrected",
+    "mono_seven_scenes",
 )
 
 

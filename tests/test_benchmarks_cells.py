@@ -7,20 +7,16 @@ import json
 import pytest
 import yaml
 
-from benchmarks import cells
 from benchmarks.cells import (
-    MONO_UNAVAILABLE,
     CellError,
     CellRunner,
     CellSkipped,
     SynthScene,
     dataset_cell,
-    mono_available,
     read_results,
     synthetic_cell,
     timing_breakdown,
 )
-from slam.config import SlamConfig
 from slam.runner import METRICS
 
 TINY = SynthScene(seed=0, frames=3, resolution=(64, 48))
@@ -119,15 +115,6 @@ def test_absent_real_data_skips_with_the_reason(tmp_path):
     with pytest.raises(CellSkipped, match="dataset replica-room0 not found in .*HIERSLAM_DATA"):
         runner.run(cell)
     assert not runner.results_path.exists()
-
-
-def test_mono_cells_are_skipped_by_a_build_without_the_mono_mode(tmp_path, monkeypatch):
-    assert mono_available() == ("mode" in SlamConfig.__dataclass_fields__)
-    monkeypatch.setattr(cells, "mono_available", lambda: False)
-    cell = synthetic_cell(TINY, "none", tag="mono", overrides={"mode": "mono"})
-    with pytest.raises(CellSkipped, match=MONO_UNAVAILABLE):
-        CellRunner(tmp_path).run(cell)
-    assert not (tmp_path / "scenes").exists()  # skipped before any work
 
 
 def test_cells_name_what_they_change():

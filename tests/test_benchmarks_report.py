@@ -61,7 +61,6 @@ def test_the_report_and_the_targets_share_cells_when_their_settings_agree():
 
 def test_a_tiny_report_with_absent_data(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("HIERSLAM_DATA", str(tmp_path / "no-data"))
-    monkeypatch.setattr(report, "mono_available", lambda: False)
     rows = tmp_path / "render.jsonl"
     rows.write_text("".join(json.dumps(r) + "\n" for r in RENDER_ROWS))
     out = tmp_path / "report"
@@ -83,22 +82,25 @@ def test_a_tiny_report_with_absent_data(tmp_path, monkeypatch, capsys):
     assert table["flat"][6] == "1.000"
     assert "7scenes-redkitchen-64x48-0-3-none: skipped (dataset 7scenes-redkitchen not found" in text
     assert "replica-room0-64x48-0-3-onehot: skipped" in text
-    assert "monocular mode not available in this build" in text
+    assert "| synthetic room | ours mono, simulated prior, scale/shift correction on |" in text
     assert "| 64x48 | 2000 | 4 | 20.0 | 40.0 | 60.0 | 2.0 | 8.0 | 1.5 | 5.00 | 40.0 |" in text
     with Image.open(out / "semantics.png") as image:
         assert image.format == "PNG" and image.size[0] > 100
     lines = read_results(out / "results.jsonl")
     assert sorted(r["cell"] for r in lines if r["kind"] == "cell") == [
         "synth-s0-64x48-3f-binary", "synth-s0-64x48-3f-flat", "synth-s0-64x48-3f-onehot",
+        "synth-s0-64x48-3f-onehot-mono-corrected", "synth-s0-64x48-3f-onehot-mono-uncorrected",
     ]  # fmt: skip
     assert [r["backend"] for r in lines if r["kind"] == "render"] == ["torch", "cpu"]
     capsys.readouterr()
+    runs = len(cell_lines(out))
+    assert runs == 5
 
     # the targets reuse the report's runs (same names, same settings), and record their verdicts
     assert slam_targets.main(["--out", str(out), "--scale", "tiny", "--only", "memory", "mapping"]) == 0
     printed = capsys.readouterr().out
     document = json.loads(printed[: printed.index("\n\n")])
-    assert len(cell_lines(out)) == 3
+    assert len(cell_lines(out)) == runs
     checks = {c["quantity"]: c for c in document["targets"]}
     onehot = checks["bytes/Gaussian one-hot / flat"]
     assert onehot["measured"] == pytest.approx(96 / 436) and onehot["verdict"] == "PASS"
@@ -109,7 +111,7 @@ def test_a_tiny_report_with_absent_data(tmp_path, monkeypatch, capsys):
 
     # a second invocation reuses every finished cell
     assert report.main(["--suite", "quick", "--scale", "tiny", "--out", str(out), "--only", "semantics"]) == 0
-    assert len(cell_lines(out)) == 3
+    assert len(cell_lines(out)) == runs
     assert "0 run now, 3 reused" in (out / "REPORT.md").read_text()
 
 
@@ -119,6 +121,22 @@ def test_targets_without_data_are_skipped_with_the_reason(tmp_path, monkeypatch,
     (check,) = json.loads((tmp_path / "targets.json").read_text())["targets"]
     assert check["target"] == "room0" and check["verdict"] == "SKIP"
     assert "replica-room0 not found" in check["detail"]
+
+
+def test_mono_targets_check_and_report(tmp_path, capsys):
+    argv = ["--out", str(tmp_path), "--scale", "tiny", "--only", "mono_synthetic", "mono_uncorrected"]
+    assert slam_targets.main(argv) == 0
+    checks = json.loads((tmp_path / "targets.json").read_text())["targets"]
+    by_quantity = {(c["target"], c["quantity"]): c for c in checks}
+    ate = by_quantity[("mono_synthetic", "ATE RMSE cm (Sim(3))")]
+    assert ate["verdict"] in ("PASS", "FAIL") and ate["threshold"] == 3.0 and ate["measured"] >= 0
+    assert "Sim(3) scale" in ate["detail"]
+    assert by_quantity[("mono_synthetic", "depth L1 cm (x Sim(3) scale)")]["verdict"] == "INFO"
+    versus = by_quantity[("mono_uncorrected", "ATE RMSE cm without correction vs with")]
+    assert versus["comparison"] == ">" and versus["threshold"] == pytest.approx(ate["measured"])
+    folders = sorted(p.name for p in (tmp_path / "cells").iterdir())
+    assert folders == ["synth-s0-64x48-3f-onehot-mono-corrected", "synth-s0-64x48-3f-onehot-mono-uncorrected"]
+    assert "| mono_uncorrected: PSNR dB |" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
