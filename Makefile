@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export OMP_NUM_THREADS ?= 1
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: demo test lint venv clean
+.PHONY: demo test lint venv clean report targets
 
 venv: $(STAMP)
 
@@ -21,6 +21,12 @@ demo: $(STAMP)
 	$(VENV)/bin/treegen show outputs/demo/replica_v2.json
 	rm -rf outputs/demo/run
 	$(VENV)/bin/slam run --tree outputs/demo/replica_v2.json --codec onehot --out outputs/demo/run
+
+report: $(STAMP)  # the quick paper-table report (<= 20 min here): outputs/report/REPORT.md
+	$(PY) -m benchmarks.report --suite quick --out outputs/report
+
+targets: $(STAMP)  # the SLAM targets with PASS/FAIL (hours: 7-Scenes 400 frames at 320x240)
+	$(PY) -m benchmarks.slam_targets --out outputs/targets
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

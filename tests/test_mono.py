@@ -194,6 +194,10 @@ def test_slam_run_mono_writes_sim3_metrics(room: Path, tmp_path: Path) -> None:
     resolved = (out / "config.yaml").read_text()
     assert "mode: mono" in resolved and "source: simulated" in resolved and "scale_min: 0.5" in resolved
     assert metrics["tree"].endswith("replica_v2.json")
+    # `slam eval` recomputes them with the run's own (monocular) alignment
+    assert slam_main(["eval", str(out), "--out", str(tmp_path / "again.json")]) == 0
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert again["ate_alignment"] == "sim3" and again["ate_rmse_cm"] == pytest.approx(metrics["ate_rmse_cm"])
 
 
 def test_slam_run_mono_with_a_bad_prior_folder_names_the_problem(

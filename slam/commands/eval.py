@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from slam.commands import CommandError
-from slam.config import ConfigError, SlamConfig, override
+from slam.config import MODES, ConfigError, SlamConfig, override
 from slam.data import Sequence, open_sequence
 from slam.evaluation import evaluate
 from slam.render import Camera
@@ -53,7 +53,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--every", type=int, default=None, metavar="K", help="evaluate every K-th frame (default: the run's)"
     )
     parser.add_argument(
-        "--mode", choices=("rgbd", "mono"), default="rgbd", help="ATE alignment: rgbd SE(3), mono Sim(3)"
+        "--mode",
+        choices=MODES,
+        default=None,
+        help="ATE alignment: rgbd SE(3), mono Sim(3) (default: the run's mode)",
     )
     add_machine_arguments(parser)
     parser.add_argument("--out", type=Path, metavar="JSON", help="where to write (default DIR/metrics.json)")
