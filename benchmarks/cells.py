@@ -316,26 +316,20 @@ def _mismatches(saved_path: Path, config: SlamConfig, settings: RunSettings) -> 
     ]
     problems += [
         f"{key}: folder {old!r}, cell {new!r}"
-        for key, old, new in _differences(saved, to_dict(config), to_dict(SlamConfig()))
+        for key, old, new in _differences(saved, to_dict(config))
         if key not in MACHINE_KEYS
     ]
     return problems
 
 
-_ABSENT = object()
-
-
-def _differences(old: dict, new: dict, defaults: dict, prefix: str = "") -> list[tuple[str, Any, Any]]:
-    """Differing key paths. A key the folder's config lacks was added to SlamConfig after that run: it
-    counts as equal when the cell keeps the key's default (the older code behaved as that default)."""
+def _differences(old: dict, new: dict, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """Differing key paths (a key only one side has differs too: a folder written by code without a config
+    key cannot be assumed to have behaved as today's default)."""
     out = []
     for key in sorted(set(old) | set(new), key=str):
-        a, b = old.get(key, _ABSENT), new.get(key, _ABSENT)
-        default = defaults.get(key, _ABSENT) if isinstance(defaults, dict) else _ABSENT
-        if a is _ABSENT and b == default:
-            continue
+        a, b = old.get(key), new.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
-            out += _differences(a, b, default if isinstance(default, dict) else {}, f"{prefix}{key}.")
-        elif a != b:
-            out.append((prefix + str(key), None if a is _ABSENT else a, None if b is _ABSENT else b))
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif key not in old or key not in new or a != b:
+            out.append((prefix + str(key), a, b))
     return out

@@ -12,9 +12,9 @@ The frame counts, resolutions and seeds of each suite are the `Plan` below and a
 Every SLAM run is a cell (`benchmarks.cells`) in DIR/cells/<name>/: finished cells are reused, interrupted
 ones resumed, so re-running the same command continues a suite. Every raw result is one line of
 DIR/results.jsonl. Numbers from the paper sit in separate columns or tables labelled "paper", never mixed
-with ours. Real data (`$HIERSLAM_DATA`), the Open3D baseline and monocular mode are skipped with a note
-when absent. Exit status: 0 when every cell ran or was skipped for a stated reason, 1 when a cell failed
-(the others still run and the report is still written), 2 for bad arguments, 130 on Ctrl-C.
+with ours. Real data (`$HIERSLAM_DATA`) and the Open3D baseline are skipped with a note when absent.
+Exit status: 0 when every cell ran or was skipped for a stated reason, 1 when a cell failed (the others
+still run and the report is still written), 2 for bad arguments, 130 on Ctrl-C.
 """
 
 # ruff: noqa: E402  (the thread setting must precede the imports that load torch)
@@ -493,7 +493,10 @@ def semantics_section(ctx: Context) -> Section:
         f"Synthetic rooms (seeds {', '.join(map(str, plan.seeds))}, {plan.synth_frames} frames each) with "
         f"the shipped Replica tree ({len(tree.leaves())} classes, {tree_stats(tree).num_levels} levels). "
         "mIoU is Hier-SLAM's per-frame protocol (classes present in GT or prediction, mean over frames), "
-        "mean ± standard deviation over the seeds. MB = 2**20 bytes of float32 map parameters. Paper: "
+        "mean ± standard deviation over the seeds. Decoding (`semantics.decode`, default path+decoder): "
+        "one-hot and binary leaves are the arg-max of the tree-path log-likelihood plus the inter-level "
+        "decoder's log-probabilities; flat has no decoder (arg-max of its logits). "
+        "MB = 2**20 bytes of float32 map parameters. Paper: "
         "Replica average over 4 sequences, 1200x680, GPU, Hier-SLAM's tree of 102 classes.",
     ]
     if results:
@@ -724,6 +727,9 @@ def _our_tracking_row(data: str, method: str, result: CellResult, paper: tuple |
     ]
 
 
+PAPER_TUM_MONO = (("fr1/desk", "6.20", "21.91"), ("fr2/xyz", "3.22", "24.67"))
+
+
 def tracking_section(ctx: Context) -> Section:
     section = Section("Tracking and reconstruction")
     plan = ctx.plan
@@ -750,6 +756,11 @@ def tracking_section(ctx: Context) -> Section:
         "paper's tables hold. Depth L1, PSNR and SSIM: the final map rendered at every processed frame. "
         "Paper columns: Hier-SLAM++ one-hot on the whole room0 sequence at 1200x680 on a GPU (not the same "
         "frames).",
+        "",
+        "For orientation only, the paper's monocular Hier-SLAM++ (DUSt3R prior, GPU) on TUM RGB-D, which is "
+        "not in the data folder here (our monocular rows use a simulated prior on other scenes):",
+        "",
+        *table(("paper: sequence", "paper: ATE RMSE cm", "paper: PSNR dB"), PAPER_TUM_MONO),
     ]
     return section
 

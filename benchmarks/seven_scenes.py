@@ -52,6 +52,7 @@ from benchmarks.machine import git_commit, machine_name, utc_now
 from slam.config import SlamConfig, override, to_dict
 from slam.data import Sequence, open_sequence, parse_frames, parse_resolution
 from slam.metrics import Trajectory, evaluate_trajectory, read_tum
+from slam.paths import data_root
 from slam.runner import (
     CHECKPOINT,
     CONFIG,
@@ -66,7 +67,7 @@ from treegen.atomic import atomic_write_text
 from treegen.errors import TreegenError
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = REPO.parent / "shared" / "data" / "7scenes-redkitchen"
+SEQUENCE = "7scenes-redkitchen"
 DEFAULT_OUT = REPO / "outputs" / "benchmarks" / "seven_scenes"
 RESULT_FILE = "seven_scenes.json"
 OURS_DIR = "ours"
@@ -253,7 +254,10 @@ def notes(document: dict[str, Any]) -> list[str]:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
-        "--data", type=Path, default=DEFAULT_DATA, help=f"7-Scenes sequence folder (default {DEFAULT_DATA})"
+        "--data",
+        type=Path,
+        default=data_root() / SEQUENCE,
+        help=f"7-Scenes sequence folder (default $HIERSLAM_DATA/{SEQUENCE}, now {data_root() / SEQUENCE})",
     )
     parser.add_argument("--frames", default="0:400", help="START:END[:STEP] dataset frames (default 0:400)")
     parser.add_argument("--resolution", default="320x240", help="processing WxH (default 320x240)")

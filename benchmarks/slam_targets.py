@@ -320,12 +320,17 @@ class Targets:
     def mono_uncorrected(self) -> list[Check]:
         corrected = self.result(mono_synthetic_cell(self.plan, correction=True)).metrics
         raw = self.result(mono_synthetic_cell(self.plan, correction=False)).metrics
-        detail = f"corrected {_num(corrected.get('ate_rmse_cm'))} cm"
+        quantity = "ATE RMSE cm without correction vs with"
+        reference = corrected.get("ate_rmse_cm")
+        measured = raw.get("ate_rmse_cm")
+        if reference is None:
+            missing = "corrected ATE not measured"
+            versus = Check("mono_uncorrected", quantity, measured, ">", 0.0, "FAIL", missing)
+        else:
+            detail = f"corrected {_num(reference)} cm"
+            versus = Check.of("mono_uncorrected", quantity, measured, ">", reference, detail)
         return [
-            Check.of(
-                "mono_uncorrected", "ATE RMSE cm without correction vs with", raw.get("ate_rmse_cm"), ">",
-                corrected.get("ate_rmse_cm") or 0.0, detail,
-            ),  # fmt: skip
+            versus,
             Check.reported("mono_uncorrected", "PSNR dB", raw.get("psnr")),
             Check.reported("mono_uncorrected", "leaf mIoU %", raw.get("miou")),
             Check.reported("mono_uncorrected", "Gaussians", raw.get("gaussians")),

@@ -205,8 +205,16 @@ class SemanticConfig:
     4096 random labelled pixels per iteration (an unbiased estimate of the full-image term): on all 19200
     pixels of a 160x120 frame it cost ~50 ms per iteration, as much as the rest of a one-hot iteration."""
 
+    decode: Literal["path+decoder", "path"] = "path+decoder"
+    """How rendered embeddings become classes in the evaluation and renders: "path" the arg-max of the
+    tree-path log-likelihood alone; "path+decoder" adds the inter-level decoder's log-probabilities (one-hot
+    and binary codes; flat has no decoder, both are the same there). Blended boundary pixels decode to a
+    third class on the path alone (slam.semantics.codec): leaf mIoU 56.6 % vs 92.9 % on the 100-frame
+    synthetic room."""
+
     def __post_init__(self) -> None:
         _check_choice(self, "codec", CODEC_KINDS)
+        _check_choice(self, "decode", ("path+decoder", "path"))
         _check_non_negative(self, "weight")
         _check_positive(self, "init_scale", "embedding_lr")
 

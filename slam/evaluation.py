@@ -9,8 +9,9 @@ the silhouette, as SplaTAM evaluates it), and mIoU over the classes present in t
 prediction (void and label ids the tree does not know are ignored); each metric is the mean over frames.
 ATE uses every processed frame: camera centres after Umeyama alignment, SE(3) for RGB-D and Sim(3) for
 monocular runs (`ate_scale` is the Sim(3) scale, GT metres per map unit); `ate_splatam_cm` is SplaTAM's
-differently defined number (see `slam.metrics.ate`; null in monocular mode, it has no scale). A monocular map
-has no metric unit: its depth L1 is computed on the rendered depth times `ate_scale` (null without GT poses).
+differently defined number (see `slam.metrics.ate`; null for monocular maps, it has no scale). A monocular map
+has no metric unit: its depth L1 is computed on the rendered depth times `ate_scale` (null without GT poses
+or when a monocular map is evaluated with SE(3)).
 
 Keys (all floats unrounded; null where not applicable: no GT poses -> ATE null, no labels or codec none ->
 mIoU null, images smaller than the 11-pixel SSIM window -> SSIM null):
@@ -104,7 +105,7 @@ def render_at(
     backend: str = "auto",
 ) -> FrameRender:
     """Render the system's map at any pose; semantics decoded tree-consistently when the codec has them,
-    with the inter-level decoder's opinion added when the system has one (see slam.semantics.codec)."""
+    with the inter-level decoder's opinion added when the system has one and `semantics.decode` says so."""
     semantic = has_semantics(codec)
     if semantic and system.map.dim != codec.dim:
         raise SlamError(
@@ -114,7 +115,8 @@ def render_at(
     class_ids = levels = None
     if semantic:
         loss = system.semantic_loss
-        scorer = loss.leaf_log_probs if loss is not None and loss.decoder is not None else None
+        with_decoder = system.config.semantics.decode == "path+decoder" and loss is not None
+        scorer = loss.leaf_log_probs if with_decoder and loss.decoder is not None else None
         decoded = codec.decode(out.features, leaf_scorer=scorer)
         class_ids, levels = decoded.class_ids, decoded.nodes
     return FrameRender(out.color, out.depth, out.silhouette, class_ids, levels)
@@ -187,7 +189,9 @@ def evaluate(
     means = _Means()
     level_count = codec.hierarchy.num_levels if semantic else 0
     trajectory = _trajectory_metrics(system, sequence, mode)
-    depth_scale = 1.0 if mode == "rgbd" else trajectory["ate_scale"]
+    # A monocular map has no metric unit: only a Sim(3) alignment to the GT trajectory gives its scale.
+    metric_map = system.config.mode == "rgbd"
+    depth_scale = 1.0 if metric_map else trajectory["ate_scale"] if mode == "mono" else None
     evaluated = 0
     with torch.no_grad():
         for position in range(0, processed, every):
@@ -264,7 +268,7 @@ def _trajectory_metrics(system: SlamSystem, sequence: FrameSource, mode: str) ->
         log.warning("ATE not computed: %s", exc)
         return out
     out.update(ate_rmse_cm=100.0 * result.rmse_m, ate_mean_cm=100.0 * result.mean_m, ate_scale=result.scale)
-    if mode == "mono":
+    if mode == "mono" or system.config.mode == "mono":
         return out
     try:
         out["ate_splatam_cm"] = 100.0 * ate_splatam(estimate, gt)

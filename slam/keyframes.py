@@ -80,7 +80,7 @@ def select_keyframes(
     points: Tensor,  # [M, 3] world points sampled from the current frame
     camera: Camera,
     window: int,
-    selection: str = "best",
+    selection: str,
     generator: torch.Generator | None = None,
 ) -> list[int]:
     """Indices into `keyframes` of the latest keyframe and `window - 2` others that overlap the current

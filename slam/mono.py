@@ -6,7 +6,8 @@ from here instead of the sensor:
 - With a prior and `correction` (the paper): the depth D and silhouette S of the map are rendered at the
   frame's pose (the constant-velocity guess before tracking, the tracked pose after), and `align_prior` fits
   lambda, tau of lambda D_hat + tau ~ D / S over S > visible_threshold (slam.priors.fit_scale_shift). The
-  first frame has no map to align to: it keeps lambda = 1, tau = 0 and so fixes the map's scale. The keyframe
+  first frame has no map to align to: its lambda, tau start at 1, 0 (held there by L_reg only) and so set
+  the map's scale. The keyframe
   then carries a `ScaleShift` that mapping optimises with the map under L_reg (slam.mapping).
 - With a prior and no correction: the prior is used as it comes (scale and shift of its image set).
 - Without a prior (source "none", MonoGS-style): `placeholder_depth` is the map's own depth where it is
@@ -16,7 +17,6 @@ from here instead of the sensor:
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import torch
@@ -25,8 +25,6 @@ from torch import Tensor
 from slam.config import MonoConfig
 from slam.priors import ScaleShift, fit_scale_shift
 
-log = logging.getLogger("slam.mono")
-
 OPAQUE_SILHOUETTE = 0.5  # where the map is opaque enough for its depth to place a new Gaussian
 
 
@@ -34,7 +32,8 @@ OPAQUE_SILHOUETTE = 0.5  # where the map is opaque enough for its depth to place
 class Alignment:
     scale: float
     shift: float
-    fitted: bool  # False: too few visible pixels (or a degenerate prior); the previous values were kept
+    fitted: bool  # False: too few visible pixels; the previous values were kept
+    reason: str = ""  # why not fitted
 
 
 def align_prior(
@@ -43,27 +42,23 @@ def align_prior(
     silhouette: Tensor,  # [H, W]
     config: MonoConfig,
     previous: tuple[float, float],
-    frame_index: int,
 ) -> Alignment:
     """Least-squares scale and shift of the prior against the map's depth over its visible region."""
     visible = silhouette.detach() > config.visible_threshold
-    normalized = rendered_depth.detach() / silhouette.detach().clamp(min=1e-6)
-    fit = fit_scale_shift(prior, normalized, visible, min_pixels=config.min_fit_pixels)
+    fit = fit_scale_shift(prior, normalized_depth(rendered_depth, silhouette), visible, config.min_fit_pixels)
     if fit.method == "identity":
-        log.warning(
-            "frame %d: the prior cannot be aligned (%s); keeping the previous scale %.4g and shift %.4g",
-            frame_index, fit.reason, *previous,
-        )  # fmt: skip
-        return Alignment(*previous, fitted=False)
+        return Alignment(*previous, fitted=False, reason=fit.reason)
     return Alignment(fit.scale, fit.shift, fitted=True)
 
 
-def aligned_depth(prior: Tensor, alignment: Alignment) -> Tensor:  # [1, H, W] -> [1, H, W], 0 stays missing
-    return torch.where(prior > 0, alignment.scale * prior + alignment.shift, torch.zeros_like(prior))
-
-
 def scale_shift_module(alignment: Alignment, device: torch.device) -> ScaleShift:
+    """lambda, tau as a module: `module(prior)` is the aligned depth (0 stays missing), optimisable."""
     return ScaleShift(alignment.scale, alignment.shift).to(device)
+
+
+def normalized_depth(rendered_depth: Tensor, silhouette: Tensor) -> Tensor:  # [1, H, W], [H, W] -> [1, H, W]
+    """The composited depth divided by the silhouette: the surface depth where the map is opaque."""
+    return rendered_depth.detach() / silhouette.detach().clamp(min=1e-6)
 
 
 def placeholder_depth(
@@ -77,7 +72,7 @@ def placeholder_depth(
     at the distance of the ones seen), or `initial_depth` when the map covers nothing (no prior: "none")."""
     if rendered_depth is None or silhouette is None:
         return torch.full((1, *shape), float(initial_depth), device=device)
-    normalized = rendered_depth.detach() / silhouette.detach().clamp(min=1e-6)
+    normalized = normalized_depth(rendered_depth, silhouette)
     opaque = (silhouette.detach() > OPAQUE_SILHOUETTE)[None] & (normalized > 0)
     fill = float(normalized[opaque].median()) if bool(opaque.any()) else float(initial_depth)
     return torch.where(opaque, normalized, torch.full_like(normalized, fill))

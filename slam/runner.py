@@ -455,8 +455,12 @@ def _write_outputs(
         tree=None if codec.kind == "none" else str(settings.tree), timing=timing.summary(),
     )  # fmt: skip
     positions = default_render_frames(system.frames_processed)
-    write_renders(out / "renders", system, sequence, codec, positions, backend=backend)
-    write_trajectory_plot(out / "trajectory.png", trajectory.poses, sequence.gt_poses())
+    depth_scale = 1.0 if system.config.mode == "rgbd" else metrics["ate_scale"]
+    write_renders(
+        out / "renders", system, sequence, codec, positions, backend=backend, depth_scale=depth_scale
+    )
+    alignment = str(metrics["ate_alignment"])
+    write_trajectory_plot(out / "trajectory.png", trajectory.poses, sequence.gt_poses(), alignment)
     with atomic_open(out / METRICS, "w") as f:
         json.dump(metrics, f, indent=2, allow_nan=False)
         f.write("\n")

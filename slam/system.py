@@ -34,7 +34,7 @@ from slam.gaussians import GaussianMap, LearningRates
 from slam.keyframes import Keyframe, sample_points, select_keyframes
 from slam.mapping import MappingStats, densify, optimize_map, prune
 from slam.metrics.trajectory import Trajectory
-from slam.mono import Alignment, align_prior, aligned_depth, placeholder_depth, scale_shift_module
+from slam.mono import Alignment, align_prior, placeholder_depth, scale_shift_module
 from slam.pose import constant_velocity, invert_pose
 from slam.priors import DepthPrior, ScaleShift
 from slam.render import Camera, resolve_backend
@@ -284,7 +284,10 @@ class SlamSystem:
         if not self.mono:
             view.depth = frame.depth.to(self.device, torch.float32)
             if not bool((view.depth > 0).any()):
-                raise SlamError(f"frame {frame.index}: the depth image has no valid pixel")
+                raise SlamError(
+                    f"frame {frame.index}: the depth image has no valid pixel (colour-only data needs "
+                    "--mode mono)"
+                )
             if not bool(torch.isfinite(view.depth).all()):
                 raise SlamError(f"frame {frame.index}: depth contains NaN or infinite values")
         else:
@@ -325,11 +328,19 @@ class SlamSystem:
             shape = (self.camera.height, self.camera.width)
             view.depth = placeholder_depth(rendered, silhouette, shape, mono.initial_depth, self.device)
             return
-        alignment = align_prior(view.prior, rendered, silhouette, mono, self.last_alignment, view.frame_index)
-        view.depth = aligned_depth(view.prior, alignment)
+        alignment = align_prior(view.prior, rendered, silhouette, mono, self.last_alignment)
+        module = scale_shift_module(alignment, self.device)
+        with torch.no_grad():
+            view.depth = module(view.prior)
         if final:
+            if not alignment.fitted:
+                log.warning(
+                    "frame %d: the prior cannot be aligned (%s); keeping the previous scale %.4g and "
+                    "shift %.4g",
+                    view.frame_index, alignment.reason, alignment.scale, alignment.shift,
+                )  # fmt: skip
             self.last_alignment = (alignment.scale, alignment.shift)
-            view.scale_shift = scale_shift_module(alignment, self.device)
+            view.scale_shift = module
 
     def _targets(self, frame: Frame) -> SemanticTargets | None:
         if self.codec is None or frame.semantics is None:

@@ -57,9 +57,12 @@ def write_renders(
     codec: SemanticCodec | None,
     frame_positions: Iterable[int],
     backend: str = "auto",
+    depth_scale: float | None = 1.0,
 ) -> list[Path]:
     """Write the render PNGs (see the module docstring) into `out_dir` for the given positions in the
-    sequence (`sequence.frame(i)`, each processed by `system`); returns the paths written."""
+    sequence (`sequence.frame(i)`, each processed by `system`); returns the paths written. `depth_scale`
+    turns rendered depth into metres (a monocular map: its Sim(3) scale; None: unknown, drawn in map units
+    without the error panel)."""
     out = Path(out_dir)
     written: list[Path] = []
     semantic = has_semantics(codec)
@@ -75,7 +78,7 @@ def write_renders(
         written.append(
             save_figure(
                 Path(f"{stem}_depth.png"),
-                depth_figure(rendered.depth[0].cpu().numpy(), frame.depth[0].cpu().numpy()),
+                _depth_panels(rendered.depth[0].cpu().numpy(), frame.depth[0].cpu().numpy(), depth_scale),
             )
         )
         if semantic:
@@ -163,15 +166,23 @@ def image_figure(
     return figure
 
 
+def _depth_panels(depth: np.ndarray, gt: np.ndarray, scale: float | None) -> Figure:
+    if scale is None:
+        return depth_figure(depth, None, unit="map units")
+    unit = "m" if scale == 1.0 else f"m, map x {scale:.4g}"
+    return depth_figure(depth * scale, gt, unit=unit)
+
+
 def depth_figure(
-    depth: np.ndarray,  # [H, W] rendered depth, metres
+    depth: np.ndarray,  # [H, W] rendered depth, metres (or `unit`)
     gt: np.ndarray | None,  # [H, W] ground truth, metres, <= 0 or NaN invalid; None: rendered depth alone
+    unit: str = "m",
 ) -> Figure:
     """Rendered and GT depth on the GT's colour scale with one colorbar, and the absolute error in cm."""
     reference = depth if gt is None else gt
     valid = np.isfinite(reference) & (reference > 0)
     low, high = (float(reference[valid].min()), float(reference[valid].max())) if valid.any() else (0.0, 1.0)
-    panels = [(depth, "rendered depth (m)")]
+    panels = [(depth, f"rendered depth ({unit})")]
     if gt is not None:
         panels.append((np.ma.masked_where(~valid, gt), "ground truth (m)"))
     figure = _figure(len(panels) + (gt is not None), depth.shape[0] / depth.shape[1], extra_width=0.8)
@@ -208,9 +219,11 @@ def write_trajectory_plot(
     path: str | os.PathLike[str],
     est_c2w: np.ndarray,  # [N, 4, 4] estimated camera-to-world
     gt_c2w: np.ndarray | None,  # [N, 4, 4] ground truth of the same frames, None without GT
+    alignment: str = "se3",
 ) -> None:
-    """Top-down PNG of the estimate against the ground truth, the estimate SE(3)-aligned onto it (as ATE
-    is computed); without ground truth (or with too few poses to align) the estimate as it is."""
+    """Top-down PNG of the estimate against the ground truth, the estimate aligned onto it as ATE is computed
+    (`alignment` "se3" for RGB-D, "sim3" for monocular runs); without ground truth (or with too few poses to
+    align) the estimate as it is."""
     est = np.asarray(est_c2w, dtype=np.float64)[:, :3, 3]
     if gt_c2w is None:
         plot_trajectories(path, None, est, f"{len(est)} poses (no ground truth)")
@@ -221,9 +234,10 @@ def write_trajectory_plot(
             f"write_trajectory_plot: {len(est)} estimated poses but {len(gt)} ground-truth poses"
         )
     try:
-        result = ate(est, gt, "se3")
+        result = ate(est, gt, alignment)
         aligned = result.transform.apply(est)
-        title = f"{len(est)} poses, SE(3)-aligned, ATE RMSE {100 * result.rmse_m:.2f} cm"
+        name = {"se3": "SE(3)", "sim3": "Sim(3)"}[alignment]
+        title = f"{len(est)} poses, {name}-aligned, ATE RMSE {100 * result.rmse_m:.2f} cm"
     except AlignmentError as exc:
         aligned = est
         title = f"{len(est)} poses, not aligned ({exc})"

@@ -91,21 +91,19 @@ def test_a_folder_made_with_other_settings_is_an_error_naming_the_key(finished):
         runner.run(changed)
 
 
-def test_keys_added_to_the_config_after_a_run_count_as_their_default(finished, tmp_path):
+def test_a_folder_from_code_without_a_config_key_is_not_reused(finished):
     runner, cell, _ = finished
-    config = yaml.safe_load((runner.folder(cell) / "config.yaml").read_text())
-    del config["map_every"]  # as written by a version without this field (its default is 1)
-    (runner.folder(cell) / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    path = runner.folder(cell) / "config.yaml"
+    original = path.read_text()
+    config = yaml.safe_load(original)
+    del config["keyframes"]["selection"]  # written before the key existed: it behaved as "best"
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
+    try:
+        with pytest.raises(CellError, match=r"keyframes\.selection: folder None, cell 'random'"):
+            runner.run(cell)
+    finally:
+        path.write_text(original)
     assert runner.run(cell).reused
-    del config["semantics"]["codec"]  # absent, but the cell's value (onehot) is also the default
-    (runner.folder(cell) / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
-    assert runner.run(cell).reused
-    none = synthetic_cell(TINY, "none")
-    none_folder = runner.folder(none)
-    none_folder.mkdir(parents=True)
-    (none_folder / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
-    with pytest.raises(CellError, match=r"semantics\.codec: folder None, cell 'none'"):
-        runner.run(none)
 
 
 def test_absent_real_data_skips_with_the_reason(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -376,6 +377,19 @@ def test_scannet_names_frames_missing_a_depth_pose_or_colour_file(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------- folder
+def test_folder_without_depth_is_a_colour_only_sequence(tmp_path):
+    root = make_folder(tmp_path / "mono", n=2)
+    shutil.rmtree(root / "depth")
+    assert detect_format(root) == "folder"
+    seq = open_sequence(root, resolution=(4, 3))
+    frame = seq.frame(1)
+    assert seq.native_camera == Camera(5.0, 6.0, 3.5, 2.5, W, H)  # its size from the colour images
+    assert frame.color.shape == (3, 3, 4) and frame.depth.shape == (1, 3, 4) and not frame.depth.any()
+    (root / "intrinsics.txt").unlink()
+    with pytest.raises(DatasetError, match="depth/ with matching file names .optional for colour-only"):
+        open_sequence(root, format="folder")
+
+
 def test_folder_without_poses_and_with_every_pose_form(tmp_path):
     root = make_folder(tmp_path / "mine", n=3)
     seq = open_sequence(root)

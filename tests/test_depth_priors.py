@@ -71,7 +71,7 @@ def test_image_sets_follow_the_documented_example() -> None:
         (20, 22, 24, 26),
         (21, 23, 25),
     ]
-    assert sets.set_id(14) == 4 and sets.set_of(23) == (21, 23, 25)
+    assert sets.set_id(14) == 4 and sets.members(sets.set_id(23)) == (21, 23, 25)
 
 
 @pytest.mark.parametrize("size", [1, 2, 4])
@@ -152,7 +152,6 @@ def test_parse_source() -> None:
 
 def test_none_source_provides_no_depth(sequence: slam.data.Sequence, frames: list) -> None:
     prior = open_depth_prior(DepthPriorConfig(), sequence)
-    assert prior.provides_depth is False
     assert prior.depth(0, frames[0]) is None
     assert prior.set_id(3) == 0 and prior.set_id(5) == 2  # 12 frames: one short block, skip 3
 
@@ -175,7 +174,6 @@ def test_a_model_for_a_source_without_one_is_an_error(sequence: slam.data.Sequen
 
 def test_simulated_prior_shape_and_missing_pixels(sequence: slam.data.Sequence, frames: list) -> None:
     prior = simulated(sequence)
-    assert prior.provides_depth
     depth = prior.depth(0, frames[0])
     assert depth.shape == (1, HEIGHT, WIDTH) and depth.dtype == torch.float32
     assert torch.isfinite(depth).all() and (depth >= 0).all()
@@ -296,7 +294,6 @@ def open_dir(folder: Path, sequence: slam.data.Sequence, **fields: object):  # n
 def test_dir_npy_maps_round_trip(tmp_path: Path, sequence: slam.data.Sequence, frames: list) -> None:
     maps = model_maps(frames)
     prior = open_dir(write_npy(tmp_path / "npy", maps), sequence)
-    assert prior.provides_depth
     for p in (0, 5, 11):
         depth = prior.depth(p, frames[p])
         assert depth.shape == (1, HEIGHT, WIDTH) and depth.dtype == torch.float32
@@ -420,7 +417,6 @@ class FakeModel:
 def test_an_injected_model_runs_once_per_image_set(sequence: slam.data.Sequence, frames: list) -> None:
     model = FakeModel()
     prior = open_depth_prior(DepthPriorConfig(source="dust3r"), sequence, model=model)
-    assert prior.provides_depth
     for p in range(FRAMES):
         depth = prior.depth(p, frames[p])
         assert depth.shape == (1, HEIGHT, WIDTH) and depth.dtype == torch.float32

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -180,6 +181,22 @@ def test_frame_renders_decode_every_level(system: SlamSystem, frames: list[Frame
     unprocessed = Frame(99, 0.0, frames[0].color, frames[0].depth, None, None)
     with pytest.raises(SlamError, match="frame 99 was not processed"):
         frame_renders(system, unprocessed, system.camera, system.codec)
+
+
+def test_decoding_rule_follows_the_config(system: SlamSystem, frames: list[Frame]) -> None:
+    out = system.map.render(system.camera, system.history.world_to_camera[1], semantics=True, backend="torch")
+    path_only = system.codec.decode(out.features)
+    with_decoder = system.codec.decode(out.features, leaf_scorer=system.semantic_loss.leaf_log_probs)
+    default = frame_renders(system, frames[1], system.camera, system.codec, backend="torch")
+    assert torch.equal(default.class_ids, with_decoder.class_ids)
+    config = system.config
+    try:
+        system.config = replace(config, semantics=replace(config.semantics, decode="path"))
+        ablation = frame_renders(system, frames[1], system.camera, system.codec, backend="torch")
+    finally:
+        system.config = config
+    assert torch.equal(ablation.class_ids, path_only.class_ids)
+    assert not torch.equal(path_only.class_ids, with_decoder.class_ids)  # the rules differ on this map
 
 
 def test_ground_truth_labels_treat_unknown_ids_as_void(system: SlamSystem) -> None:

@@ -46,4 +46,4 @@ def test_best_takes_the_most_overlapping_and_random_draws_among_the_overlapping(
         again = select_keyframes(keyframes, points, CAMERA, 4, "random", torch.Generator().manual_seed(seed))
         assert again == chosen  # the system's seeded generator makes it reproducible
     assert draws == {0, 1, 2, 3, 4, 5}
-    assert select_keyframes([], points, CAMERA, 4) == []
+    assert select_keyframes([], points, CAMERA, 4, "random") == []

@@ -16,7 +16,7 @@ import slam.data
 from slam.cli import main as slam_main
 from slam.config import MonoConfig, SlamConfig, override
 from slam.metrics.ate import ate
-from slam.mono import Alignment, align_prior, aligned_depth, placeholder_depth
+from slam.mono import align_prior, placeholder_depth, scale_shift_module
 from slam.priors import DepthPriorConfig, open_depth_prior
 from slam.synth import SynthConfig, write_scene
 from slam.system import SlamError, SlamSystem
@@ -70,24 +70,22 @@ def test_align_prior_recovers_the_scale_and_shift_of_the_rendered_depth() -> Non
     rendered = truth * silhouette  # what the rasteriser composites
     prior = (truth - 0.3) / 1.7  # the map is 1.7 x prior + 0.3
     prior[:, :4] = 99.0  # garbage where the map does not see
-    alignment = align_prior(prior, rendered, silhouette, MonoConfig(), (1.0, 0.0), frame_index=3)
+    alignment = align_prior(prior, rendered, silhouette, MonoConfig(), (1.0, 0.0))
     assert alignment.fitted
     assert alignment.scale == pytest.approx(1.7, rel=1e-6) and alignment.shift == pytest.approx(0.3, abs=1e-6)
-    assert torch.allclose(aligned_depth(prior, alignment)[:, 4:], truth[:, 4:], atol=1e-5)
+    aligned = scale_shift_module(alignment, torch.device("cpu"))(prior)
+    assert torch.allclose(aligned[:, 4:], truth[:, 4:], atol=1e-5)
 
 
-def test_align_prior_keeps_the_previous_values_when_too_little_is_visible(
-    caplog: pytest.LogCaptureFixture,
-) -> None:
+def test_align_prior_keeps_the_previous_values_when_too_little_is_visible() -> None:
     prior = torch.rand(1, 10, 10) + 1
     silhouette = torch.zeros(10, 10)
     silhouette[0, :5] = 1.0  # 5 visible pixels < min_fit_pixels
-    with caplog.at_level("WARNING", logger="slam.mono"):
-        alignment = align_prior(prior, prior * silhouette, silhouette, MonoConfig(), (2.5, -0.1), 17)
-    assert alignment == Alignment(2.5, -0.1, fitted=False)
-    assert "frame 17: the prior cannot be aligned" in caplog.text
+    alignment = align_prior(prior, prior * silhouette, silhouette, MonoConfig(), (2.5, -0.1))
+    assert (alignment.scale, alignment.shift, alignment.fitted) == (2.5, -0.1, False)
+    assert "only 5 usable pixels" in alignment.reason
     missing = torch.zeros(1, 2, 2)
-    assert torch.equal(aligned_depth(missing, alignment), missing)  # holes stay holes
+    assert torch.equal(scale_shift_module(alignment, torch.device("cpu"))(missing), missing)  # holes stay
 
 
 def test_placeholder_depth_uses_the_map_where_it_is_opaque_and_its_median_elsewhere() -> None:
@@ -141,6 +139,27 @@ def test_monocular_run_without_a_prior_needs_no_depth(sequence: slam.data.Sequen
         assert "prior_reg" not in (result.mapping.losses if result.mapping else {})
     assert all(not kf.depth_supervised and bool((kf.depth > 0).all()) for kf in system.keyframes)
     assert torch.isfinite(torch.as_tensor(system.trajectory().poses)).all()
+
+
+def test_a_colour_only_folder_runs_monocular(
+    room: Path, sequence: slam.data.Sequence, tmp_path: Path
+) -> None:
+    folder = tmp_path / "colour_only"
+    (folder / "rgb").mkdir(parents=True)
+    for position in range(4):
+        source = room / "results" / f"frame{position:06d}.jpg"  # the Replica layout slam synth writes
+        (folder / "rgb" / f"{position:04d}.jpg").write_bytes(source.read_bytes())
+    camera = sequence.native_camera
+    (folder / "intrinsics.txt").write_text(f"{camera.fx} {camera.fy} {camera.cx} {camera.cy}\n")
+    colour_only = slam.data.open_sequence(folder)
+    assert colour_only.format == "folder" and not colour_only.has_poses
+    system = mono_system(colour_only, source="none")
+    for i in range(len(colour_only)):
+        system.process(colour_only.frame(i))
+    assert system.frames_processed == 4 and np.isfinite(system.trajectory().poses).all()
+    rgbd = SlamSystem(override(SlamConfig(), {"semantics": {"codec": "none"}}), colour_only.camera)
+    with pytest.raises(SlamError, match="no valid pixel .colour-only data needs --mode mono"):
+        rgbd.process(colour_only.frame(0))
 
 
 def test_monocular_checkpoint_continues_identically(sequence: slam.data.Sequence) -> None:

@@ -23,7 +23,7 @@ def test_noiseless_data_gives_the_exact_scale_and_shift() -> None:
     prior = random_depth().double()
     rendered = 2.5 * prior - 0.3
     fit = fit_scale_shift(prior, rendered, everywhere(prior))
-    assert fit.method == "affine" and not fit.degenerate
+    assert fit.method == "affine"
     assert fit.scale == pytest.approx(2.5, abs=1e-12)
     assert fit.shift == pytest.approx(-0.3, abs=1e-12)
     assert fit.pixels == 24 * 32
@@ -74,7 +74,7 @@ def test_too_few_pixels_fall_back_to_identity_with_a_reason() -> None:
     mask[0, :5] = True
     fit = fit_scale_shift(prior, 2 * prior, mask, min_pixels=6)
     assert (fit.scale, fit.shift, fit.method, fit.pixels) == (1.0, 0.0, "identity", 5)
-    assert fit.degenerate and "only 5 usable pixels" in fit.reason
+    assert fit.method == "identity" and "only 5 usable pixels" in fit.reason
     assert math.isnan(fit.rms)
 
 
@@ -158,8 +158,8 @@ def test_scale_shift_state_round_trips_with_its_start_values() -> None:
     assert restored.regularizer().item() == pytest.approx(0.2, abs=1e-6)
 
 
-def test_from_fit_starts_at_the_fitted_values() -> None:
+def test_a_module_started_at_a_fit_reproduces_it() -> None:
     prior = random_depth()
-    module = ScaleShift.from_fit(fit_scale_shift(prior, 3 * prior + 1, everywhere(prior)))
+    module = ScaleShift(*fit_scale_shift(prior, 3 * prior + 1, everywhere(prior)))
     assert module.values() == pytest.approx((3.0, 1.0), abs=1e-5)
     assert module.regularizer().item() == 0.0

@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from slam.commands import CommandError
 from slam.config import BACKEND_NAMES, MODES, SlamConfig, override
 from slam.data import FORMAT_NAMES, detect_format, open_sequence, parse_resolution
 from slam.runner import (
@@ -112,6 +113,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     config, section = _base_config(args)
     config = override(config, _config_changes(args))
+    if args.depth_prior is not None and config.mode != "mono":
+        raise CommandError("--depth-prior is for monocular runs: add --mode mono (or mode: mono in --config)")
     settings = RunSettings.from_section(
         section,
         data=args.data,

@@ -2,7 +2,7 @@
 
     my_scene/
       rgb/<name>.png|jpg          colour images (8-bit RGB)
-      depth/<name>.png|npy        depth with the SAME file stem as its colour image:
+      depth/<name>.png|npy        optional; depth with the SAME file stem as its colour image:
                                   16-bit PNG holding metres x depth_scale, or a float .npy in metres
       intrinsics.txt              `fx fy cx cy` or `fx fy cx cy width height` on one line,
                                   or a 3x3 camera matrix on three lines
@@ -14,10 +14,11 @@
       folder.yaml (or meta.json)  optional: {depth_scale: 1000, fps: 30}
 
 Frames are the colour images in natural sort order (`2.png` before `10.png`); frame i is the i-th.
-Every colour image needs a depth image with the same stem and vice versa. Timestamps come from the
-TUM-style poses.txt when it has them, else i / fps. Without poses.txt the sequence has no ground-truth
-poses (`has_poses` is False) and everything else works the same. Lines starting with `#` are comments.
-Values in intrinsics.txt and poses.txt may be separated by spaces, tabs or commas.
+Every colour image needs a depth image with the same stem and vice versa; a sequence without a depth/
+folder is colour-only (depth reads as invalid everywhere: monocular runs, `slam run --mode mono`).
+Timestamps come from the TUM-style poses.txt when it has them, else i / fps. Without poses.txt the sequence
+has no ground-truth poses (`has_poses` is False) and everything else works the same. Lines starting with
+`#` are comments. Values in intrinsics.txt and poses.txt may be separated by spaces, tabs or commas.
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ _DIGITS = re.compile(r"(\d+)")
 
 
 def looks_like_folder(root: Path) -> bool:
-    return (root / "rgb").is_dir() and (root / "depth").is_dir()
+    intrinsics = any((root / name).is_file() for name in ("intrinsics.txt", "intrinsics.json"))
+    return (root / "rgb").is_dir() and ((root / "depth").is_dir() or intrinsics)
 
 
 def natural_key(name: str) -> list:
@@ -176,12 +178,14 @@ def open_folder(
 ) -> Sequence:
     if not looks_like_folder(root):
         raise DatasetError(
-            f"{root}: not a folder sequence (expected rgb/ and depth/ with matching file names, "
-            "and intrinsics.txt or intrinsics.json)"
+            f"{root}: not a folder sequence (expected rgb/, depth/ with matching file names (optional for "
+            "colour-only sequences), and intrinsics.txt or intrinsics.json)"
         )
     colors = _files_by_stem(root / "rgb", _COLOR_SUFFIXES)
-    depths = _files_by_stem(root / "depth", _DEPTH_SUFFIXES)
-    for what, have, need in (("depth", depths, colors), ("colour", colors, depths)):
+    has_depth = (root / "depth").is_dir()
+    depths = _files_by_stem(root / "depth", _DEPTH_SUFFIXES) if has_depth else {}
+    pairs = (("depth", depths, colors), ("colour", colors, depths)) if has_depth else ()
+    for what, have, need in pairs:
         missing = sorted(set(need) - set(have), key=natural_key)
         if missing:
             raise DatasetError(
@@ -191,7 +195,8 @@ def open_folder(
         raise DatasetError(f"{root / 'rgb'}: no colour images (.png or .jpg)")
     stems = sorted(colors, key=natural_key)
     meta = read_meta(root)
-    camera = read_intrinsics(_intrinsics_file(root), images.image_size(depths[stems[0]]))
+    sized_by = depths[stems[0]] if has_depth else colors[stems[0]]
+    camera = read_intrinsics(_intrinsics_file(root), images.image_size(sized_by))
 
     poses: list[np.ndarray | None] = [None] * len(stems)
     stamps = [i / meta["fps"] for i in range(len(stems))]
@@ -203,7 +208,7 @@ def open_folder(
             index=i,
             timestamp=stamps[i],
             color_path=colors[stem],
-            depth_path=depths[stem],
+            depth_path=depths.get(stem),
             pose=poses[i],
             pose_source=f"poses.txt, line {i + 1} of the poses",
         )

@@ -47,7 +47,7 @@ class FrameRecord:
     index: int
     timestamp: float
     color_path: Path
-    depth_path: Path
+    depth_path: Path | None  # None: a colour-only sequence (monocular runs); depth reads as all invalid
     label_path: Path | None = None
     pose: np.ndarray | None = None  # [4, 4] float64 camera-to-world
     pose_source: str = ""  # where the pose was read, for messages ("traj.txt, row 6", "pose/12.txt")
@@ -146,10 +146,13 @@ class Sequence:
         record = self._records[i]
         self._check_image_sizes(record)
         color = images.read_color(record.color_path)  # [H, W, 3] uint8
-        depth = images.read_depth(record.depth_path, self.depth_scale)  # [H, W] float32 metres
+        if record.depth_path is None:
+            depth = np.zeros((self.native_camera.height, self.native_camera.width), dtype=np.float32)
+        else:
+            depth = images.read_depth(record.depth_path, self.depth_scale)  # [H, W] float32 metres
+            if not np.any(depth > 0):
+                log.warning("frame %d (%s): depth has no valid pixel", record.index, record.depth_path)
         labels = None if record.label_path is None else images.read_labels(record.label_path)
-        if not np.any(depth > 0):
-            log.warning("frame %d (%s): depth has no valid pixel", record.index, record.depth_path)
         if self.distortion is not None:
             color, depth = images.undistort(color, depth, self.native_camera, self.distortion)
         cam = self.camera
@@ -164,19 +167,21 @@ class Sequence:
     def _check_image_sizes(self, record: FrameRecord) -> None:
         """Size mismatches are errors that name the file: silently stretching would misregister."""
         expected = (self.native_camera.width, self.native_camera.height)
-        depth_size = images.image_size(record.depth_path)
-        if depth_size != expected:
-            raise DatasetError(
-                f"frame {record.index}: depth image {record.depth_path} is {_wxh(depth_size)}, "
-                f"the camera of this sequence is {_wxh(expected)}"
-            )
+        if record.depth_path is not None:
+            depth_size = images.image_size(record.depth_path)
+            if depth_size != expected:
+                raise DatasetError(
+                    f"frame {record.index}: depth image {record.depth_path} is {_wxh(depth_size)}, "
+                    f"the camera of this sequence is {_wxh(expected)}"
+                )
         if self._resize_inputs:
             return
+        reference = "camera" if record.depth_path is None else f"depth image {record.depth_path.name}"
         for kind, path in (("colour", record.color_path), ("label", record.label_path)):
             if path is not None and (size := images.image_size(path)) != expected:
                 raise DatasetError(
-                    f"frame {record.index}: {kind} image {path} is {_wxh(size)} but the depth image "
-                    f"{record.depth_path.name} is {_wxh(expected)}"
+                    f"frame {record.index}: {kind} image {path} is {_wxh(size)} but the {reference} "
+                    f"is {_wxh(expected)}"
                 )
 
 

@@ -37,10 +37,6 @@ class ScaleShiftFit:
     method: Literal["affine", "scale", "identity"]
     reason: str = ""
 
-    @property
-    def degenerate(self) -> bool:
-        return self.method != "affine"
-
     def __iter__(self):
         return iter((self.scale, self.shift))
 
@@ -100,10 +96,6 @@ class ScaleShift(nn.Module):
         self.shift = nn.Parameter(torch.tensor(float(shift)))
         self.register_buffer("scale0", torch.tensor(float(scale)))
         self.register_buffer("shift0", torch.tensor(float(shift)))
-
-    @classmethod
-    def from_fit(cls, fit: ScaleShiftFit) -> ScaleShift:
-        return cls(fit.scale, fit.shift)
 
     def forward(self, prior: Tensor) -> Tensor:  # [..., H, W] -> [..., H, W], 0 where the prior is missing
         return torch.where(prior > 0, self.scale * prior + self.shift, torch.zeros_like(prior))

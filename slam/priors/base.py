@@ -32,8 +32,6 @@ class DepthPrior(ABC):
     of `frame.depth`, 0 where the prior has no value, or None when the source provides no depth.
     """
 
-    provides_depth: bool = True
-
     def __init__(self, config: DepthPriorConfig, sequence: Sequence) -> None:
         self.config = config
         self.sets = ImageSets(len(sequence), config.set_size, config.set_skip)
@@ -77,8 +75,6 @@ class DepthPrior(ABC):
 
 class NoDepthPrior(DepthPrior):
     """Source "none": no depth at all; the SLAM loop initialises depth itself (constant, then photometric)."""
-
-    provides_depth = False
 
     def _depth(self, position: int, frame: Frame) -> None:
         return None

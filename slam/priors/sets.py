@@ -59,10 +59,6 @@ class ImageSets:
         step = self._block_skip(block)
         return tuple(p for p in range(start + r, end, step)[: self.size])
 
-    def set_of(self, position: int) -> tuple[int, ...]:
-        """Positions of the frames that share a set with the frame at `position` (itself included)."""
-        return self.members(self.set_id(position))
-
     def _block_skip(self, block: int) -> int:
         remaining = self.count - block * self.block_length
         if remaining >= self.block_length:
