@@ -271,7 +271,11 @@ def fmt(value: Any, digits: int = 2) -> str:
 def table(header: Iterable[str], rows: Iterable[Iterable[Any]]) -> list[str]:
     header = list(header)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    for row in rows:
+        cells = [str(cell) for cell in row]
+        if len(cells) != len(header):  # a shifted row would put our numbers under a paper column
+            raise ValueError(f"table row has {len(cells)} cells for {len(header)} columns: {cells}")
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
@@ -815,7 +819,7 @@ def _open3d_rows(ctx: Context, section: Section) -> list[list[str]]:
             fmt(row.get("ate_rmse_cm"), 3),
             fmt(row.get("ate_mean_cm"), 3),
             fmt(row.get("ate_splatam_cm"), 3),
-            *("-",) * 5,  # no Sim(3) scale, no map to render: no depth L1, PSNR, SSIM
+            *("-",) * 4,  # no Sim(3) scale, no map to render: no depth L1, PSNR, SSIM
             fmt(row.get("s_per_frame_median")),
             *("-",) * 4,
         ]
@@ -1056,7 +1060,8 @@ def render_report(ctx: Context, sections: list[Section], command: str, elapsed_s
         f"7-Scenes frames {plan.seven_frames} at {plan.seven_resolution[0]}x{plan.seven_resolution[1]}; "
         f"scaling {plan.scaling_frames} frames; monocular {plan.mono_frames} frames; runtime repetitions "
         f"{plan.runtime_repeats}",
-        f"- Cells: {len(ctx.ran)} run now, {len(set(ctx.reused))} reused from earlier runs in this folder; "
+        f"- Cells: {len(ctx.ran)} run now, {len(set(ctx.reused))} reused (finished earlier in this folder "
+        "or in this invocation); "
         f"wall time of this invocation {elapsed_s / 60:.1f} min",
         "- Raw results: results.jsonl (one JSON object per line); runs: cells/<name>/ (config.yaml repeats "
         "a run with `slam run --config cells/<name>/config.yaml`)",

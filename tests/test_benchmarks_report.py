@@ -34,6 +34,8 @@ def test_formatting_helpers():
     assert report.fmt(None) == "-" and report.fmt(float("nan")) == "-"
     assert report.fmt(1.2345, 2) == "1.23" and report.fmt(7) == "7"
     assert report.table(["a", "b"], [[1, "-"]]) == ["| a | b |", "|---|---|", "| 1 | - |"]
+    with pytest.raises(ValueError, match="table row has 3 cells for 2 columns"):
+        report.table(["a", "b"], [[1, 2, 3]])
     assert report.mean_sd([1.0, 3.0]) == "2.00 ± 1.41" and report.mean_sd([None]) == "-"
 
 
