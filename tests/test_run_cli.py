@@ -88,7 +88,7 @@ def skip_renders(monkeypatch: pytest.MonkeyPatch) -> list[list[int]]:
     monkeypatch.setattr(
         slam_runner,
         "write_renders",
-        lambda out, system, seq, codec, positions, backend: calls.append(positions),
+        lambda out, system, seq, codec, positions, backend, depth_scale: calls.append(positions),
     )
     return calls
 
