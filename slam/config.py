@@ -60,6 +60,13 @@ class TrackingConfig:
     """Finite-difference step of the twist for the Jacobian (radians and metres)."""
     lm_min_improvement: float = 1e-4
     """LM stops when an accepted step lowers the loss by less than this fraction."""
+    coarse_levels: int = 0
+    """Coarse-to-fine: first optimise at 1/2^k resolution for k = coarse_levels..1 (each with the full
+    iteration budget; the map's radii widened by 2^k), then at full resolution. It widens the basin of
+    convergence: on tests/test_tracking.py's box scene (128x96) 2 levels recover an 8 cm / 3 degree offset
+    that one level does not. Off by default: on 7-Scenes redkitchen at 320x240, where plain LM loses the
+    camera at frames 40-44 (8 or 20 iterations alike; the same frames at 160x120 stay within 3 cm), 1 or 2
+    levels on frames 30-42 still drifted 5-8 cm, so they are not yet the fix there."""
     depth_weight: float = 1.0
     """w1: weight of the L1 depth term (metres)."""
     color_weight: float = 0.5
@@ -77,7 +84,9 @@ class TrackingConfig:
         _check_positive(
             self, "adam_iterations", "lm_iterations", "rotation_lr", "translation_lr", "lm_fd_step"
         )
-        _check_non_negative(self, "lm_damping", "lm_min_improvement", "depth_weight", "color_weight")
+        _check_non_negative(
+            self, "lm_damping", "lm_min_improvement", "depth_weight", "color_weight", "coarse_levels"
+        )
         _check_unit_interval(self, "silhouette_threshold")
 
 

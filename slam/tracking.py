@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from slam.config import TrackingConfig
@@ -115,18 +116,54 @@ def track(
     config: TrackingConfig,
     backend: str = "auto",
 ) -> TrackingResult:
-    """Optimise the pose of one frame; the method is `config.method`."""
+    """Optimise the pose of one frame; the method is `config.method`, coarse to fine when
+    `config.coarse_levels` > 0."""
     started = time.perf_counter()
     initial = initial_world_to_camera.double()
     optimise = _track_lm if config.method == "lm" else _track_adam
-    pose, loss, initial_loss, iterations, renders, mask_pixels = optimise(
-        frozen, target, camera, initial, config, backend
+    pose, iterations, renders, coarse_initial_loss = initial, 0, 0, None
+    for level in range(config.coarse_levels, 0, -1):
+        small_map, small_target, small_camera = coarser(frozen, target, camera, 2**level)
+        pose, _, level_initial_loss, level_iterations, level_renders, _ = optimise(
+            small_map, small_target, small_camera, pose, config, backend
+        )
+        iterations, renders = iterations + level_iterations, renders + level_renders
+    if config.coarse_levels > 0:
+        with torch.no_grad():  # the loss at the start pose, at full resolution, for the result
+            image, alpha = frozen.render(initial, camera, backend)
+        coarse_initial_loss = float(tracking_loss(image, alpha, target, config))
+        renders += 1
+    pose, loss, initial_loss, level_iterations, level_renders, mask_pixels = optimise(
+        frozen, target, camera, pose, config, backend
     )
+    iterations, renders = iterations + level_iterations, renders + level_renders
     if not torch.isfinite(pose).all():
         raise FloatingPointError("tracking produced a non-finite pose")
     return TrackingResult(
-        pose, loss, initial_loss, iterations, renders, time.perf_counter() - started, mask_pixels
-    )
+        pose, loss, initial_loss if coarse_initial_loss is None else coarse_initial_loss, iterations,
+        renders, time.perf_counter() - started, mask_pixels,
+    )  # fmt: skip
+
+
+def coarser(
+    frozen: FrozenMap, target: TrackingTarget, camera: Camera, factor: int
+) -> tuple[FrozenMap, TrackingTarget, Camera]:
+    """The tracking problem at 1/`factor` resolution: the target averaged over factor x factor blocks (depth
+    over its valid pixels), the camera resized by the pixel-centre rule, and the map's radii widened by
+    `factor` so that its render is as smooth as the averaged image (isotropic Gaussians of about a pixel
+    would otherwise fall between the coarse pixels and leave holes in the silhouette)."""
+    height, width = target.color.shape[-2:]
+    small = camera.resized(max(width // factor, 1), max(height // factor, 1))
+    crop_h, crop_w = small.height * factor, small.width * factor
+    color = F.avg_pool2d(target.color[None, :, :crop_h, :crop_w], factor)[0]
+    depth = target.depth[:, :crop_h, :crop_w]
+    valid = (depth > 0).to(depth.dtype)
+    depth_sum = F.avg_pool2d((depth * valid)[None], factor)[0]
+    valid_share = F.avg_pool2d(valid[None], factor)[0]
+    mean_depth = depth_sum / valid_share.clamp(min=1e-12)
+    depth = torch.where(valid_share > 0, mean_depth, torch.zeros_like(depth_sum))
+    widened = FrozenMap(frozen.means, frozen.radii * factor, frozen.opacities, frozen.colors)
+    return widened, TrackingTarget(color, depth), small
 
 
 def _track_adam(

@@ -10,7 +10,7 @@ import torch
 from slam.config import TrackingConfig
 from slam.pose import invert_pose, pose_distance, se3_exp
 from slam.render import Camera
-from slam.tracking import FrozenMap, TrackingTarget, track
+from slam.tracking import FrozenMap, TrackingTarget, coarser, track
 
 
 def textured_box_map(camera: Camera) -> FrozenMap:
@@ -97,3 +97,38 @@ def test_no_overlap_keeps_the_initial_pose() -> None:
         result = track(frozen, target, camera, away, TrackingConfig(method=method), backend="auto")
         assert result.mask_pixels == 0
         assert torch.equal(result.world_to_camera, away)
+
+
+def test_coarser_averages_the_target_and_widens_the_map() -> None:
+    camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+    frozen = textured_box_map(camera)
+    color = torch.rand(3, 48, 64)
+    depth = torch.rand(1, 48, 64) + 1.0
+    depth[0, 0, 0] = 0.0  # invalid: the block's depth is the mean of its three valid pixels
+    depth[0, 2:4, 2:4] = 0.0  # a wholly invalid block stays invalid
+    small_map, small, small_camera = coarser(frozen, TrackingTarget(color, depth), camera, 2)
+    assert small_camera == camera.resized(32, 24)
+    assert small.color.shape == (3, 24, 32) and small.depth.shape == (1, 24, 32)
+    assert torch.allclose(small.color[:, 5, 7], color[:, 10:12, 14:16].mean(dim=(1, 2)))
+    assert small.depth[0, 0, 0] == pytest.approx(float(depth[0, :2, :2].sum() / 3))
+    assert small.depth[0, 1, 1] == 0.0
+    assert torch.equal(small_map.radii, 2 * frozen.radii) and torch.equal(small_map.means, frozen.means)
+
+
+def test_coarse_to_fine_recovers_what_one_level_cannot() -> None:
+    """8 cm and ~3 degrees off: beyond one resolution's basin, within a coarser one's."""
+    camera = Camera(fx=100.0, fy=100.0, cx=63.5, cy=47.5, width=128, height=96)
+    frozen = textured_box_map(camera)
+    true_w2c = torch.eye(4, dtype=torch.float64)
+    image, alpha = frozen.render(true_w2c, camera, backend="torch")
+    target = TrackingTarget(
+        color=(image[:3] / alpha).clone(), depth=torch.where(alpha > 0.5, image[3] / alpha, 0.0)[None].clone()
+    )
+    start = se3_exp(torch.tensor([0.06, -0.04, 0.03, 0.03, -0.04, 0.02], dtype=torch.float64)) @ true_w2c
+    errors = {}
+    for levels in (0, 2):
+        config = TrackingConfig(method="lm", lm_iterations=8, coarse_levels=levels)
+        result = track(frozen, target, camera, start, config, backend="auto")
+        errors[levels] = pose_distance(invert_pose(result.world_to_camera), invert_pose(true_w2c))[0]
+        assert result.initial_loss > result.loss
+    assert errors[2] < 0.005 and errors[2] < 0.5 * errors[0], errors
