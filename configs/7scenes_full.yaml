@@ -1,6 +1,7 @@
 # 7-Scenes at its full resolution (640x480; not in the paper) with the TUM budgets of SplaTAM, the closest
 # Kinect-v1 dataset: Adam tracking with 200 iterations, 30 mapping iterations, a window of 24 keyframes.
 tracking:
+  zero_velocity_fallback: true
   method: adam
   adam_iterations: 200
 mapping:

@@ -1,6 +1,7 @@
 # TUM RGB-D at the paper's resolution (640x480) with SplaTAM's TUM budgets: Adam tracking with 200
 # iterations, 30 mapping iterations, a mapping window of 24 keyframes. Meant for a GPU (--device cuda).
 tracking:
+  zero_velocity_fallback: true
   method: adam
   adam_iterations: 200
 mapping:

@@ -60,6 +60,13 @@ class TrackingConfig:
     """Finite-difference step of the twist for the Jacobian (radians and metres)."""
     lm_min_improvement: float = 1e-4
     """LM stops when an accepted step lowers the loss by less than this fraction."""
+    zero_velocity_fallback: bool = False
+    """Also try the previous pose (zero velocity) as the start and keep whichever explains the frame better
+    (mean loss per masked pixel), so that the velocity of one badly tracked frame is not extrapolated frame
+    after frame. On by the 7-Scenes and TUM presets (handheld, irregular motion): on 7-Scenes redkitchen at
+    320x240 the constant-velocity start alone lost the camera at frames 40-44 (21 cm off at frame 44, error
+    growing 3-4 cm per frame), with the fallback the error peaked at 8 cm at frame 51 and came back to 4 cm
+    by frame 55. Off elsewhere (smooth trajectories: no measured need, one extra render per frame)."""
     coarse_levels: int = 0
     """Coarse-to-fine: first optimise at 1/2^k resolution for k = coarse_levels..1 (each with the full
     iteration budget; the map's radii widened by 2^k), then at full resolution. It widens the basin of

@@ -39,7 +39,7 @@ from slam.pose import constant_velocity, invert_pose
 from slam.priors import DepthPrior, ScaleShift
 from slam.render import Camera, resolve_backend
 from slam.semantics import SemanticCodec, SemanticLoss, SemanticTargets
-from slam.tracking import FrozenMap, TrackingResult, TrackingTarget, track
+from slam.tracking import FrozenMap, TrackingResult, TrackingTarget, best_start, track
 from treegen.errors import TreegenError
 
 log = logging.getLogger("slam.system")
@@ -213,10 +213,13 @@ class SlamSystem:
         config = self.config.tracking
         if not view.depth_supervised:
             config = replace(config, depth_weight=0.0)
+        frozen = FrozenMap.from_params(self.map.params)
+        start = initial
+        if config.zero_velocity_fallback:
+            candidates = [initial, self.history.world_to_camera[-1]]
+            start = best_start(frozen, target, self.camera, candidates, config, self.backend)
         try:
-            result = track(
-                FrozenMap.from_params(self.map.params), target, self.camera, initial, config, self.backend
-            )
+            result = track(frozen, target, self.camera, start, config, self.backend)
         except FloatingPointError as exc:
             raise SlamError(f"tracking diverged at frame {view.frame_index}: {exc}") from None
         if result.mask_pixels == 0:

@@ -145,6 +145,30 @@ def track(
     )  # fmt: skip
 
 
+@torch.no_grad()
+def best_start(
+    frozen: FrozenMap,
+    target: TrackingTarget,
+    camera: Camera,
+    candidates: list[Tensor],  # [4, 4] world-to-camera start poses, the preferred one first
+    config: TrackingConfig,
+    backend: str = "auto",
+) -> Tensor:
+    """The candidate with the lowest mean tracking loss per masked pixel (a sum would favour poses that see
+    less of the map); ties and empty masks keep the earlier candidate."""
+    best, best_loss = candidates[0], math.inf
+    for pose in candidates:
+        image, alpha = frozen.render(pose.double(), camera, backend)
+        mask = loss_mask(alpha, target, config)
+        pixels = int(mask.sum())
+        if pixels == 0:
+            continue
+        loss = float(weighted_residuals(image, alpha, target, config).abs()[:, mask].sum()) / pixels
+        if loss < best_loss:
+            best, best_loss = pose, loss
+    return best
+
+
 def coarser(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, factor: int
 ) -> tuple[FrozenMap, TrackingTarget, Camera]:

@@ -10,7 +10,7 @@ import torch
 from slam.config import TrackingConfig
 from slam.pose import invert_pose, pose_distance, se3_exp
 from slam.render import Camera
-from slam.tracking import FrozenMap, TrackingTarget, coarser, track
+from slam.tracking import FrozenMap, TrackingTarget, best_start, coarser, track
 
 
 def textured_box_map(camera: Camera) -> FrozenMap:
@@ -132,3 +132,22 @@ def test_coarse_to_fine_recovers_what_one_level_cannot() -> None:
         errors[levels] = pose_distance(invert_pose(result.world_to_camera), invert_pose(true_w2c))[0]
         assert result.initial_loss > result.loss
     assert errors[2] < 0.005 and errors[2] < 0.5 * errors[0], errors
+
+
+def test_best_start_takes_the_candidate_that_explains_the_frame_better() -> None:
+    camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+    frozen = textured_box_map(camera)
+    true_w2c = torch.eye(4, dtype=torch.float64)
+    image, alpha = frozen.render(true_w2c, camera, backend="torch")
+    target = TrackingTarget(
+        color=(image[:3] / alpha).clone(), depth=torch.where(alpha > 0.5, image[3] / alpha, 0.0)[None].clone()
+    )
+    runaway = se3_exp(torch.tensor([0.08, 0.0, 0.0, 0.0, 0.03, 0.0], dtype=torch.float64))  # extrapolated
+    still = se3_exp(torch.tensor([0.005, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=torch.float64))  # previous pose
+    config = TrackingConfig()
+    assert torch.equal(best_start(frozen, target, camera, [runaway, still], config), still)
+    assert torch.equal(best_start(frozen, target, camera, [still, runaway], config), still)
+    behind = torch.eye(4, dtype=torch.float64)
+    behind[2, 3] = -10.0  # sees nothing: never chosen, and alone it is kept
+    assert torch.equal(best_start(frozen, target, camera, [behind, runaway], config), runaway)
+    assert torch.equal(best_start(frozen, target, camera, [behind], config), behind)
