@@ -53,15 +53,20 @@ def textured_box_map(camera: Camera) -> FrozenMap:
     )
 
 
+def rendered_target(frozen: FrozenMap, camera: Camera, world_to_camera: torch.Tensor) -> TrackingTarget:
+    """The frame the map itself renders at a pose: what tracking must recover that pose from."""
+    image, alpha = frozen.render(world_to_camera, camera, backend="torch")
+    return TrackingTarget(
+        color=(image[:3] / alpha).clone(), depth=torch.where(alpha > 0.5, image[3] / alpha, 0.0)[None].clone()
+    )
+
+
 @pytest.mark.parametrize("method", ["lm", "adam"])
 def test_tracking_recovers_a_small_perturbation(method: str) -> None:
     camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
     frozen = textured_box_map(camera)
     true_w2c = torch.eye(4, dtype=torch.float64)
-    image, alpha = frozen.render(true_w2c, camera, backend="torch")
-    target = TrackingTarget(
-        color=(image[:3] / alpha).clone(), depth=torch.where(alpha > 0.5, image[3] / alpha, 0.0)[None].clone()
-    )
+    target = rendered_target(frozen, camera, true_w2c)
     # 2 cm and ~1 degree off.
     start = se3_exp(torch.tensor([0.015, -0.01, 0.008, 0.01, -0.012, 0.006], dtype=torch.float64)) @ true_w2c
     config = TrackingConfig(method=method, adam_iterations=200, lm_iterations=8)
@@ -77,10 +82,7 @@ def test_tracking_recovers_a_small_perturbation(method: str) -> None:
 def test_lm_needs_far_fewer_renders_than_adam() -> None:
     camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
     frozen = textured_box_map(camera)
-    image, alpha = frozen.render(torch.eye(4, dtype=torch.float64), camera, backend="torch")
-    target = TrackingTarget(
-        color=(image[:3] / alpha).clone(), depth=torch.where(alpha > 0.5, image[3] / alpha, 0.0)[None].clone()
-    )
+    target = rendered_target(frozen, camera, torch.eye(4, dtype=torch.float64))
     start = se3_exp(torch.tensor([0.01, 0.0, 0.0, 0.0, 0.005, 0.0], dtype=torch.float64))
     result = track(frozen, target, camera, start, TrackingConfig(method="lm"), backend="auto")
     assert result.renders <= 8 * 7 + 4
@@ -120,10 +122,7 @@ def test_coarse_to_fine_recovers_what_one_level_cannot() -> None:
     camera = Camera(fx=100.0, fy=100.0, cx=63.5, cy=47.5, width=128, height=96)
     frozen = textured_box_map(camera)
     true_w2c = torch.eye(4, dtype=torch.float64)
-    image, alpha = frozen.render(true_w2c, camera, backend="torch")
-    target = TrackingTarget(
-        color=(image[:3] / alpha).clone(), depth=torch.where(alpha > 0.5, image[3] / alpha, 0.0)[None].clone()
-    )
+    target = rendered_target(frozen, camera, true_w2c)
     start = se3_exp(torch.tensor([0.06, -0.04, 0.03, 0.03, -0.04, 0.02], dtype=torch.float64)) @ true_w2c
     errors = {}
     for levels in (0, 2):
@@ -138,10 +137,7 @@ def test_best_start_takes_the_candidate_that_explains_the_frame_better() -> None
     camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
     frozen = textured_box_map(camera)
     true_w2c = torch.eye(4, dtype=torch.float64)
-    image, alpha = frozen.render(true_w2c, camera, backend="torch")
-    target = TrackingTarget(
-        color=(image[:3] / alpha).clone(), depth=torch.where(alpha > 0.5, image[3] / alpha, 0.0)[None].clone()
-    )
+    target = rendered_target(frozen, camera, true_w2c)
     runaway = se3_exp(torch.tensor([0.08, 0.0, 0.0, 0.0, 0.03, 0.0], dtype=torch.float64))  # extrapolated
     still = se3_exp(torch.tensor([0.005, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=torch.float64))  # previous pose
     config = TrackingConfig()
