@@ -27,18 +27,14 @@ from slam.priors import (
     open_depth_prior,
     parse_source,
 )
-from slam.synth import SynthConfig, write_scene
+from tests.synth_rooms import synthetic_room
 
 WIDTH, HEIGHT, FRAMES = 32, 24, 12
 
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("room")
-    write_scene(
-        out, SynthConfig(seed=0, frames=FRAMES, resolution=(WIDTH, HEIGHT)), overwrite=True, progress=False
-    )
-    return out
+    return synthetic_room(tmp_path_factory, "room", FRAMES, WIDTH, HEIGHT)
 
 
 @pytest.fixture(scope="module")

@@ -18,8 +18,8 @@ from slam.config import MonoConfig, SlamConfig, override
 from slam.metrics.ate import ate
 from slam.mono import align_prior, placeholder_depth, scale_shift_module
 from slam.priors import DepthPriorConfig, open_depth_prior
-from slam.synth import SynthConfig, write_scene
 from slam.system import SlamError, SlamSystem
+from tests.synth_rooms import synthetic_room
 
 WIDTH, HEIGHT, FRAMES = 64, 48, 12
 # The default mapping budget: with 12 iterations per frame the 64x48 run drifts to 12 % of its path.
@@ -28,11 +28,7 @@ FAST = {"keyframes": {"every": 2, "window": 4}}
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("mono_room")
-    write_scene(
-        out, SynthConfig(seed=0, frames=FRAMES, resolution=(WIDTH, HEIGHT)), overwrite=True, progress=False
-    )
-    return out
+    return synthetic_room(tmp_path_factory, "mono_room", FRAMES, WIDTH, HEIGHT)
 
 
 @pytest.fixture(scope="module")
