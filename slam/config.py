@@ -60,6 +60,16 @@ class TrackingConfig:
     """Finite-difference step of the twist for the Jacobian (radians and metres)."""
     lm_min_improvement: float = 1e-4
     """LM stops when an accepted step lowers the loss by less than this fraction."""
+    lm_huber_color: float = 0.1
+    """Colour residual (per channel, [0, 1] units, before `color_weight`) beyond which LM's IRLS weights
+    switch from least squares to the L1 regime of the tracking loss."""
+    lm_huber_depth: float = 0.02
+    """Depth residual in metres (before `depth_weight`) beyond which LM's IRLS weights switch from least
+    squares to the L1 regime. Kinect depth at object boundaries, pixels the map does not yet explain and
+    misregistered colour give residuals of decimetres; under least squares (the former 0.3 m / 0.6) a few
+    of them steer the step. Measured on 7-Scenes redkitchen at 320x240, frames 0-79: ATE 2.08 -> 0.89 cm
+    (the camera no longer jumps 5 cm at frames 41-57); on the synthetic room (160x120, 30 frames)
+    0.31 -> 0.24 cm."""
     zero_velocity_fallback: bool = False
     """Also try the previous pose (zero velocity) as the start and keep whichever explains the frame better
     (mean loss per masked pixel), so that the velocity of one badly tracked frame is not extrapolated frame
@@ -92,8 +102,9 @@ class TrackingConfig:
             self, "adam_iterations", "lm_iterations", "rotation_lr", "translation_lr", "lm_fd_step"
         )
         _check_non_negative(
-            self, "lm_damping", "lm_min_improvement", "depth_weight", "color_weight", "coarse_levels"
-        )
+            self, "lm_damping", "lm_min_improvement", "lm_huber_color", "lm_huber_depth", "depth_weight",
+            "color_weight", "coarse_levels",
+        )  # fmt: skip
         _check_unit_interval(self, "silhouette_threshold")
 
 
@@ -105,8 +116,10 @@ class MappingConfig:
     """Adam steps per mapping round (Hier-SLAM: 60 on a GPU; 20 fits the 3 s/frame CPU budget at 160x120)."""
     first_frame_iterations: int = 100
     """Adam steps on the first frame, which has no map to start from."""
-    depth_weight: float = 1.0
-    """w3: weight of the L1 depth term over valid GT depth."""
+    depth_weight: float = 2.0
+    """w3: weight of the L1 depth term over valid GT depth (SplaTAM: 1.0). Measured on the synthetic room
+    (160x120, 30 frames, one-hot, densify silhouette threshold 0.97): depth L1 1.07 cm at 1.0, 0.95 cm at
+    2.0, with PSNR 30.24 / 30.26 dB and ATE 0.23 / 0.21 cm."""
     color_weight: float = 0.5
     """w4: weight of the colour term (1 - ssim_weight) L1 + ssim_weight (1 - SSIM)."""
     ssim_weight: float = 0.2
@@ -141,17 +154,31 @@ class DensifyConfig:
     0.29 cm, 1.9 cm, 1.8 s/frame; 0.6 gave 0.47 cm, 2.1 cm; 0.5 leaves holes between Gaussians at sub-pixel
     offsets, so the tracking mask (silhouette > 0.99) collapses. Over 100 frames: 1.0 gave 0.41 cm, 2.4 cm,
     2.2 s/frame; 0.75 gave 0.51 cm, 2.0 cm, 2.1 s/frame."""
+    edge_radius_scale: float = 0.5
+    """Factor on the initial radius of Gaussians on the near side of a depth edge (a 3x3 neighbour farther by
+    more than `edge_depth_jump` x depth), whose footprint otherwise blends their depth into the far side.
+    Measured on the synthetic room (160x120, 30 frames, one-hot, densify silhouette threshold 0.5, mapping
+    depth weight 1): depth L1 1.92 cm at 1.0, 1.68 cm at 0.5, 1.75 cm at 0.3 (ATE, PSNR and mIoU unchanged
+    within noise). 1.0 turns it off."""
+    edge_depth_jump: float = 0.05
+    """Relative depth jump that marks a depth edge for `edge_radius_scale`."""
     initial_opacity: float = 0.99
     """Opacity of new Gaussians. The rendered depth is not normalised by the silhouette, so its error is
     about (1 - silhouette) x depth: new surfaces start nearly opaque (SplaTAM starts at 0.5 and spends many
     more iterations raising it) and the tracking mask (silhouette > 0.99) covers them at once."""
-    silhouette_threshold: float = 0.5
-    """Add Gaussians where the rendered silhouette is below this (SplaTAM: 0.5)."""
+    silhouette_threshold: float = 0.97
+    """Add Gaussians where the rendered silhouette is below this (SplaTAM: 0.5). Disoccluded background
+    next to an object is covered only by the tails of the object's Gaussians (silhouette 0.5-0.9): with
+    SplaTAM's 0.5 it is never filled and its rendered depth stays between the object and nothing. Measured
+    on the synthetic room (160x120, 30 frames, one-hot, mapping depth weight 1): depth L1 1.65 cm at 0.5,
+    1.17 cm at 0.9, 1.07 cm at 0.97, PSNR 29.47 / 29.95 / 30.24 dB, at 30k / 35k / 40k Gaussians."""
     depth_error_factor: float = 50.0
     """... or where the map is behind the GT depth by more than this many times the median depth error."""
 
     def __post_init__(self) -> None:
-        _check_positive(self, "pixel_stride", "radius_scale", "depth_error_factor")
+        _check_positive(
+            self, "pixel_stride", "radius_scale", "depth_error_factor", "edge_radius_scale", "edge_depth_jump"
+        )
         _check_unit_interval(self, "silhouette_threshold")
         if not 0.0 < self.initial_opacity < 1.0:
             raise ConfigError(

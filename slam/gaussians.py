@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from slam.render import Camera, RenderOutput, render
@@ -231,9 +232,12 @@ def gaussians_from_pixels(
     radius_scale: float,
     initial_opacity: float,
     embedding_image: Tensor,  # [dim, H, W] initial embedding per pixel (dim may be 0)
+    edge_radius_scale: float = 1.0,
+    edge_depth_jump: float = 0.05,
 ) -> dict[str, Tensor]:
     """One Gaussian per selected pixel on the stride grid: back-projected centre, colour of the pixel,
-    radius = radius_scale * pixel_stride * depth / focal (the pixel block's footprint)."""
+    radius = radius_scale * pixel_stride * depth / focal (the pixel block's footprint), times
+    `edge_radius_scale` on the near side of a depth edge (`foreground_edges` with `edge_depth_jump`)."""
     height, width = depth.shape[-2:]
     grid = torch.zeros(height, width, dtype=torch.bool, device=depth.device)
     grid[::pixel_stride, ::pixel_stride] = True
@@ -247,6 +251,9 @@ def gaussians_from_pixels(
     means = points_cam @ c2w[:3, :3].T + c2w[:3, 3]
     focal = 0.5 * (camera.fx + camera.fy)
     radii = radius_scale * pixel_stride * z / focal
+    if edge_radius_scale != 1.0:
+        edges = foreground_edges(depth, edge_depth_jump)[rows, cols]
+        radii = torch.where(edges, radii * edge_radius_scale, radii)
     embeddings = embedding_image[:, rows, cols].T
     return {
         "means": means,
@@ -255,3 +262,12 @@ def gaussians_from_pixels(
         "colors": color[:, rows, cols].T.clamp(0.0, 1.0),
         "embeddings": embeddings.contiguous(),
     }
+
+
+def foreground_edges(depth: Tensor, relative_jump: float) -> Tensor:  # [1, H, W] metres -> [H, W] bool
+    """Valid pixels with a 3x3 neighbour farther away by more than `relative_jump` x their depth: the near
+    side of a depth discontinuity. A Gaussian there spills its depth onto the far side's pixels (at one pixel
+    from the centre a radius of 0.75 px still weighs exp(-0.5 / 0.75**2) = 0.41), so it starts smaller."""
+    farthest = F.max_pool2d(depth[None], kernel_size=3, stride=1, padding=1)[0, 0]
+    near = depth[0]
+    return (near > 0) & (farthest - near > relative_jump * near)

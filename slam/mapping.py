@@ -68,6 +68,7 @@ def densify(
         view.color, depth, invert_pose(view.world_to_camera), camera, missing,
         pixel_stride=config.pixel_stride, radius_scale=config.radius_scale,
         initial_opacity=config.initial_opacity, embedding_image=embedding_image,
+        edge_radius_scale=config.edge_radius_scale, edge_depth_jump=config.edge_depth_jump,
     )  # fmt: skip
     gmap.add(new)
     return int(new["means"].shape[0])

@@ -13,9 +13,10 @@ Two optimisers:
 - "lm" (default): Levenberg-Marquardt. Each iteration linearises the weighted residual image around the
   current pose with a forward finite-difference Jacobian (6 forward-only renders, no backward pass), solves
   the damped normal equations with iteratively reweighted least squares (Huber weights beyond
-  LM_HUBER_DELTA, a robust approximation of the L1 loss), and accepts a step only if it lowers the L1 loss on
-  the pixels of the linearisation's mask (a sum over a changing mask would reward pushing pixels out of it);
-  the damping grows on rejection and shrinks on success, so the final pose is the best one found.
+  `lm_huber_color` / `lm_huber_depth`, a robust approximation of the L1 loss), and accepts a step only if
+  it lowers the L1 loss on the pixels of the linearisation's mask (a sum over a changing mask would reward
+  pushing pixels out of it); the damping grows on rejection and shrinks on success, so the final pose is
+  the best one found.
   Measured on tests/test_tracking.py's box scene (64x48, 2 cm / 1 degree off, cpu backend, one thread):
   LM with 8 iterations (57 forward renders) ends 0.04 cm off; Adam is still 2.1 cm off after SplaTAM's 40
   steps and needs ~200 (forward + backward each) to reach 0.004 cm. On the synthetic room (160x120, map from
@@ -37,8 +38,6 @@ from slam.config import TrackingConfig
 from slam.pose import se3_exp
 from slam.render import Camera, rasterize
 
-# Residual magnitude (metres of depth, colour units) above which LM's Huber weights switch to the L1 regime.
-LM_HUBER_DELTA = 0.3
 # LM retries a rejected step this many times with a larger damping before giving up for the frame.
 LM_MAX_REJECTIONS = 4
 
@@ -238,10 +237,16 @@ def _track_lm(
         mask_pixels = int(mask.sum())
         loss = float(r0.abs()[:, mask].sum())
         initial_loss = loss
+        # Per residual channel: the weighted residuals are w_color (C - C_gt) and w_depth (D - D_gt).
+        channel_deltas = torch.tensor(
+            [config.color_weight * config.lm_huber_color] * 3 + [config.depth_weight * config.lm_huber_depth],
+            dtype=torch.float64,
+        ).clamp(min=1e-12)
         damping = config.lm_damping
         while iterations < config.lm_iterations and int(mask.sum()) >= 6:
             iterations += 1
             r_vec = r0[:, mask].reshape(-1).double()
+            huber_deltas = channel_deltas.repeat_interleave(int(mask.sum()))
             jacobian = r_vec.new_empty(6, r_vec.numel())
             for k in range(6):
                 step = torch.zeros(6, dtype=torch.float64)
@@ -249,7 +254,7 @@ def _track_lm(
                 r_k, _ = residuals(se3_exp(step) @ pose)
                 jacobian[k] = (r_k[:, mask].reshape(-1).double() - r_vec) / config.lm_fd_step
             renders += 6
-            weights = 1.0 / torch.clamp(r_vec.abs(), min=LM_HUBER_DELTA)
+            weights = 1.0 / torch.maximum(r_vec.abs(), huber_deltas)
             hessian = (jacobian * weights) @ jacobian.T
             gradient = (jacobian * weights) @ r_vec
             accepted = False

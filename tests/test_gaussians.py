@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from slam.gaussians import GaussianMap, LearningRates, gaussians_from_pixels
+from slam.gaussians import GaussianMap, LearningRates, foreground_edges, gaussians_from_pixels
 from slam.render import Camera
 
 RATES = LearningRates(means=1e-3, log_radii=1e-3, opacity_logits=0.05, colors=2.5e-3, embeddings=0.01)
@@ -124,6 +124,33 @@ def test_gaussians_from_pixels_back_projects_the_depth() -> None:
     assert torch.allclose(torch.exp(new["log_radii"]), torch.full((11,), 2 * 2.0 / 20.0))
     assert torch.allclose(new["opacity_logits"], torch.zeros(11))
     assert torch.equal(new["embeddings"][0], embedding[:, 0, 2])
+
+
+def test_foreground_edges_mark_only_the_near_side_of_a_depth_jump() -> None:
+    depth = torch.full((1, 5, 6), 3.0)
+    depth[0, :, :3] = 1.0  # a near box on the left half
+    depth[0, 0, 0] = 0.0  # invalid pixels are never edges and never count as farther
+    edges = foreground_edges(depth, relative_jump=0.05)
+    expected = torch.zeros(5, 6, dtype=torch.bool)
+    expected[:, 2] = True  # the near column touching the far half
+    assert torch.equal(edges, expected)
+    depth[0, :, 3:] = 1.04  # a 4 % step is below the threshold
+    assert not foreground_edges(depth, relative_jump=0.05).any()
+
+
+def test_gaussians_on_the_near_side_of_an_edge_start_smaller() -> None:
+    camera = Camera(fx=10.0, fy=10.0, cx=2.5, cy=1.5, width=6, height=4)
+    depth = torch.full((1, 4, 6), 2.0)
+    depth[0, :, :3] = 1.0
+    new = gaussians_from_pixels(
+        torch.rand(3, 4, 6), depth, torch.eye(4, dtype=torch.float64), camera,
+        torch.ones(4, 6, dtype=torch.bool), pixel_stride=1, radius_scale=1.0, initial_opacity=0.5,
+        embedding_image=torch.zeros(0, 4, 6), edge_radius_scale=0.5,
+    )  # fmt: skip
+    radii = torch.exp(new["log_radii"]).reshape(4, 6)
+    expected = (depth[0] / 10.0).clone()
+    expected[:, 2] *= 0.5
+    assert torch.allclose(radii, expected)
 
 
 def test_state_dict_round_trip_restores_parameters_and_moments() -> None:

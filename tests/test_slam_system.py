@@ -79,7 +79,8 @@ def test_short_run_tracks_and_maps(frames: list[Frame]) -> None:
     # The first pose is the GT pose; later estimates stay near GT even without alignment.
     assert np.allclose(trajectory.poses[0], gt[0])
     assert np.linalg.norm(trajectory.positions - gt[:, :3, 3], axis=1).max() < 0.1
-    assert color_error(system, frames[0], 0) < 0.7 * initial_error
+    # Smaller Gaussians on depth edges already make the untrained map sharp (0.027 vs 0.046 with full radii).
+    assert color_error(system, frames[0], 0) < 0.9 * initial_error
     # Semantics: the rendered embedding decodes to the right class on most labelled pixels.
     with torch.no_grad():
         out = system.map.render(system.camera, system.history.world_to_camera[-1], semantics=True)

@@ -147,3 +147,26 @@ def test_best_start_takes_the_candidate_that_explains_the_frame_better() -> None
     behind[2, 3] = -10.0  # sees nothing: never chosen, and alone it is kept
     assert torch.equal(best_start(frozen, target, camera, [behind, runaway], config), runaway)
     assert torch.equal(best_start(frozen, target, camera, [behind], config), behind)
+
+
+def test_robust_weights_ignore_a_patch_of_wrong_depth() -> None:
+    """A block of depth 30 cm too far (a Kinect artefact, an object the map has not seen) biases a least-
+    squares step; LM's Huber weights at 2 cm / 0.1 treat it like the L1 loss does and ignore it."""
+    camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+    frozen = textured_box_map(camera)
+    true_w2c = torch.eye(4, dtype=torch.float64)
+    clean = rendered_target(frozen, camera, true_w2c)
+    depth = clean.depth.clone()
+    depth[:, 10:20, 45:55] += 0.3  # 3 % of the pixels
+    target = TrackingTarget(color=clean.color, depth=depth)
+    start = se3_exp(torch.tensor([0.01, -0.008, 0.006, 0.006, -0.008, 0.004], dtype=torch.float64)) @ true_w2c
+
+    def error_cm(**huber: float) -> float:
+        config = TrackingConfig(lm_iterations=8, **huber)
+        result = track(frozen, target, camera, start, config, backend="auto")
+        return 100 * pose_distance(invert_pose(result.world_to_camera), invert_pose(true_w2c))[0]
+
+    robust = error_cm(lm_huber_depth=0.02, lm_huber_color=0.1)  # the defaults
+    least_squares = error_cm(lm_huber_depth=0.5, lm_huber_color=1.0)
+    assert robust < 0.5  # measured 0.26 cm, from 1.4 cm
+    assert least_squares > 4 * robust  # measured 2.4 cm: further off than the start
