@@ -12,7 +12,9 @@ into OUT/ours/; that folder is reused when it already holds the finished run of 
 with a note.
 
 Both trajectories are scored by the project's own metrics (`slam.metrics.evaluate_trajectory`): camera
-centres aligned onto the ground truth by SE(3) Umeyama, RMSE and mean of the remaining distances, in cm.
+centres aligned onto the ground truth by SE(3) Umeyama, RMSE and mean of the remaining distances, in cm;
+and the relative pose error between consecutive frames (`slam.metrics.rpe`, no alignment), in cm and
+degrees per frame, which separates the error each frame adds from the drift it accumulates.
 s/frame is the wall time of the method's own work per frame (ours: tracking + mapping; Open3D: building
 the RGB-D image + odometry), without reading the images from disk.
 
@@ -51,7 +53,7 @@ from benchmarks.baselines.open3d_odometry import (
 from benchmarks.machine import git_commit, machine_name, utc_now
 from slam.config import SlamConfig, override, to_dict
 from slam.data import Sequence, open_sequence, parse_frames, parse_resolution
-from slam.metrics import Trajectory, evaluate_trajectory, read_tum
+from slam.metrics import Trajectory, evaluate_trajectory, read_tum, rpe
 from slam.paths import data_root
 from slam.runner import (
     CHECKPOINT,
@@ -101,6 +103,7 @@ def trajectory_row(
             f"{method}: only {evaluation.ate.pairs} of {len(ground_truth)} frames have an estimated pose"
         )
     stats = evaluation.to_dict()
+    steps = rpe(estimate.poses[evaluation.est_index], ground_truth.poses[evaluation.gt_index])
     return {
         "method": method,
         "frames": evaluation.ate.pairs,
@@ -110,6 +113,9 @@ def trajectory_row(
         "ate_max_cm": stats["ate_max_cm"],
         "ate_splatam_cm": stats["ate_splatam_cm"],
         "alignment": ALIGNMENT,
+        "rpe_trans_cm": 100.0 * steps.trans_rmse_m,
+        "rpe_trans_median_cm": 100.0 * steps.trans_median_m,
+        "rpe_rot_deg": steps.rot_rmse_deg,
         "s_per_frame_mean": float(s_per_frame_mean),
         "s_per_frame_median": float(s_per_frame_median),
         **extra,
@@ -221,12 +227,13 @@ def _cell(value: float | None, digits: int) -> str:
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:
     lines = [
-        "| method | ATE RMSE (cm) | ATE mean (cm) | s/frame | frames |",
-        "|---|---|---|---|---|",
+        "| method | ATE RMSE (cm) | ATE mean (cm) | RPE (cm/frame) | RPE (deg/frame) | s/frame | frames |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         lines.append(
             f"| {row['method']} | {_cell(row['ate_rmse_cm'], 2)} | {_cell(row['ate_mean_cm'], 2)} | "
+            f"{_cell(row['rpe_trans_cm'], 3)} | {_cell(row['rpe_rot_deg'], 3)} | "
             f"{_cell(row['s_per_frame_mean'], 3)} | {row['frames']} |"
         )
     return "\n".join(lines)
@@ -235,7 +242,8 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
 def notes(document: dict[str, Any]) -> list[str]:
     lines = [
         f"{document['sequence']} frames {document['frames']} ({document['frame_count']} frames) at "
-        f"{document['resolution']}; ATE after {ALIGNMENT.upper()} Umeyama alignment of camera centres; "
+        f"{document['resolution']}; ATE after {ALIGNMENT.upper()} Umeyama alignment of camera centres; RPE: "
+        "RMSE over consecutive frames (no alignment); "
         f"s/frame = mean wall time per frame; OMP_NUM_THREADS={document['omp_num_threads']}."
     ]
     for row in document["rows"]:

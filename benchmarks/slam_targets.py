@@ -227,7 +227,11 @@ class Targets:
         if not rows:
             return [Check.skipped("seven_scenes", quantity, "<", 0.0, " ".join(notes))]
         (theirs,) = rows
-        detail = f"{ours['frames']} frames at {ours['resolution']}; Open3D {theirs['ate_rmse_cm']:.3f} cm"
+        detail = (
+            f"{ours['frames']} frames at {ours['resolution']}; Open3D {theirs['ate_rmse_cm']:.3f} cm; RPE "
+            f"ours {_num(ours.get('rpe_trans_cm'))} cm / {_num(ours.get('rpe_rot_deg'))} deg per frame, "
+            f"Open3D {_num(theirs.get('rpe_trans_cm'))} cm / {_num(theirs.get('rpe_rot_deg'))} deg"
+        )
         return [
             Check.of("seven_scenes", quantity, ours.get("ate_rmse_cm"), "<", theirs["ate_rmse_cm"], detail)
         ]

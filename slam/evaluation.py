@@ -17,6 +17,9 @@ Keys (all floats unrounded; null where not applicable: no GT poses -> ATE null, 
 mIoU null, images smaller than the 11-pixel SSIM window -> SSIM null):
     frames, eval_frames, eval_every, resolution ("WxH"), codec, tree,
     ate_rmse_cm, ate_mean_cm, ate_splatam_cm, ate_alignment, ate_scale,
+    rpe_trans_cm, rpe_rot_deg (RMSE of the relative pose error between consecutive processed frames, see
+    `slam.metrics.rpe`; monocular translations times `ate_scale`), rpe_worst_frames (dataset indices of the
+    frames ending the 5 worst steps, worst first: where to look when the trajectory drifts),
     depth_l1_cm, psnr, psnr_splatam, ssim, ms_ssim, miou (leaf level, percent), miou_levels (root first),
     gaussians, params_mb, semantic_params_mb, decoder_params_mb (MB = 2**20 bytes of float32 parameters),
     plus the `timing` entries (tracking_ms_per_iter, mapping_ms_per_iter, tracking_iters_per_frame,
@@ -38,6 +41,7 @@ from slam.data import Frame
 from slam.metrics.alignment import AlignmentError
 from slam.metrics.ate import ate, ate_splatam
 from slam.metrics.image import SSIM_WINDOW, depth_l1_cm, ms_ssim, psnr, ssim
+from slam.metrics.rpe import rpe
 from slam.metrics.semantic import mean_iou
 from slam.render import Camera
 from slam.semantics import SemanticCodec
@@ -48,6 +52,7 @@ log = logging.getLogger("slam.evaluation")
 MODES = ("rgbd", "mono")
 BYTES_PER_MB = 2**20
 BYTES_PER_PARAMETER = 4  # float32
+RPE_WORST_FRAMES = 5  # frames listed in `rpe_worst_frames`
 # Void pixels in the per-level maps handed to mean_iou (which ignores id 0): node ids are shifted by one.
 _VOID = 0
 
@@ -256,6 +261,7 @@ def _trajectory_metrics(system: SlamSystem, sequence: FrameSource, mode: str) ->
     out: dict[str, object] = {
         "ate_rmse_cm": None, "ate_mean_cm": None, "ate_splatam_cm": None,
         "ate_alignment": alignment, "ate_scale": None,
+        "rpe_trans_cm": None, "rpe_rot_deg": None, "rpe_worst_frames": None,
     }  # fmt: skip
     gt_poses = sequence.gt_poses()
     if gt_poses is None:
@@ -268,6 +274,14 @@ def _trajectory_metrics(system: SlamSystem, sequence: FrameSource, mode: str) ->
         log.warning("ATE not computed: %s", exc)
         return out
     out.update(ate_rmse_cm=100.0 * result.rmse_m, ate_mean_cm=100.0 * result.mean_m, ate_scale=result.scale)
+    if len(estimate) > 1:
+        steps = rpe(estimate, gt, delta=1, scale=result.scale)
+        frame_indices = system.history.frame_indices
+        out.update(
+            rpe_trans_cm=100.0 * steps.trans_rmse_m,
+            rpe_rot_deg=steps.rot_rmse_deg,
+            rpe_worst_frames=[frame_indices[i + 1] for i in steps.worst_steps(RPE_WORST_FRAMES).tolist()],
+        )
     if mode == "mono" or system.config.mode == "mono":
         return out
     try:

@@ -472,6 +472,7 @@ SUMMARY_KEYS = (
     ("gaussians", "Gaussians", "{}"),
     ("ate_rmse_cm", "ATE RMSE (cm)", "{:.3f}"),
     ("ate_splatam_cm", "ATE SplaTAM-style (cm)", "{:.3f}"),
+    ("rpe_trans_cm", "RPE per frame (cm)", "{:.3f}"),
     ("depth_l1_cm", "depth L1 (cm)", "{:.3f}"),
     ("psnr", "PSNR (dB)", "{:.2f}"),
     ("ssim", "SSIM", "{:.4f}"),

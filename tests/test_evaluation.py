@@ -17,6 +17,7 @@ from slam.data import Frame
 from slam.evaluation import evaluate, frame_renders, ground_truth_labels, memory_metrics
 from slam.metrics.ate import ate, ate_splatam
 from slam.metrics.image import depth_l1_cm, psnr
+from slam.metrics.rpe import rpe
 from slam.runner import RunSettings, execute_run
 from slam.semantics import build_codec
 from slam.synth import build_room, camera_path, render_view, synth_camera
@@ -119,6 +120,11 @@ def test_metrics_are_the_final_map_rendered_at_the_estimated_poses(
     assert metrics["ate_mean_cm"] == pytest.approx(100 * reference.mean_m, rel=1e-12)
     assert metrics["ate_splatam_cm"] == pytest.approx(100 * ate_splatam(est, gt), rel=1e-12)
     assert metrics["ate_alignment"] == "se3" and metrics["ate_scale"] == 1.0
+    steps = rpe(est, gt)
+    assert metrics["rpe_trans_cm"] == pytest.approx(100 * steps.trans_rmse_m, rel=1e-12)
+    assert metrics["rpe_rot_deg"] == pytest.approx(steps.rot_rmse_deg, rel=1e-12)
+    worst = int(np.argmax(steps.trans_errors_m))
+    assert metrics["rpe_worst_frames"][0] == frames[worst + 1].index
 
 
 def test_parameter_memory_counts_float32_per_gaussian(system: SlamSystem) -> None:

@@ -119,7 +119,9 @@ def test_script_writes_a_json_that_reopens_with_the_open3d_row(tmp_path, capsys)
     assert 0.0 < row["ate_rmse_cm"] < 1.0
     assert row["ate_mean_cm"] <= row["ate_rmse_cm"]
     table = capsys.readouterr().out
-    assert "| method | ATE RMSE (cm) | ATE mean (cm) | s/frame | frames |" in table
+    header = "| method | ATE RMSE (cm) | ATE mean (cm) | RPE (cm/frame) | RPE (deg/frame) | s/frame | frames |"
+    assert header in table
+    assert 0.0 < row["rpe_trans_cm"] < 1.0 and 0.0 < row["rpe_rot_deg"] < 1.0
     assert f"| {row['method']} | {row['ate_rmse_cm']:.2f} |" in table
 
 
@@ -161,4 +163,6 @@ def test_a_finished_run_of_the_same_frames_is_reused_and_another_selection_is_no
     expected = ate(moved[:, :3, 3], sequence.gt_poses()[:, :3, 3])
     assert row["ate_rmse_cm"] == pytest.approx(100 * expected.rmse_m, abs=1e-6)
     assert row["ate_rmse_cm"] > 1.0
+    # The moved camera spoils the two steps that touch it (5 cm each) and not the first one.
+    assert row["rpe_trans_cm"] == pytest.approx(5.0 * (2 / 3) ** 0.5, abs=1e-4)
     assert (row["s_per_frame_mean"], row["s_per_frame_median"], row["frames"]) == (2.0, 1.5, 4)

@@ -1,4 +1,4 @@
-"""Evaluation metrics: trajectory error (ATE and the SplaTAM variant), image/depth quality, semantic mIoU.
+"""Evaluation metrics: trajectory error (ATE, the SplaTAM variant, RPE), image/depth quality, semantic mIoU.
 
 Units are part of the names: `_m` metres, `_cm` centimetres, PSNR in dB, SSIM/MS-SSIM unitless, mIoU in
 percent. The trajectory metrics below need only numpy/scipy; the torch-based ones live in `slam.metrics.image`
@@ -8,6 +8,7 @@ importing torch.
 
 from slam.metrics.alignment import ALIGNMENTS, Alignment, AlignmentError, Similarity, align, umeyama
 from slam.metrics.ate import AteResult, TrajectoryEvaluation, ate, ate_splatam, evaluate_trajectory
+from slam.metrics.rpe import RpeResult, rpe
 from slam.metrics.trajectory import (
     DuplicateTimestampWarning,
     Trajectory,
@@ -26,6 +27,7 @@ __all__ = [
     "AlignmentError",
     "AteResult",
     "DuplicateTimestampWarning",
+    "RpeResult",
     "Similarity",
     "Trajectory",
     "TrajectoryError",
@@ -38,6 +40,7 @@ __all__ = [
     "format_tum",
     "poses_from_tum_rows",
     "read_tum",
+    "rpe",
     "tum_rows_from_poses",
     "umeyama",
     "write_tum",
