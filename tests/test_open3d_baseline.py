@@ -119,7 +119,7 @@ def test_script_writes_a_json_that_reopens_with_the_open3d_row(tmp_path, capsys)
     assert 0.0 < row["ate_rmse_cm"] < 1.0
     assert row["ate_mean_cm"] <= row["ate_rmse_cm"]
     table = capsys.readouterr().out
-    header = "| method | ATE RMSE (cm) | ATE mean (cm) | RPE (cm/frame) | RPE (deg/frame) | s/frame | frames |"
+    header = "| method | ATE RMSE (cm) | ATE mean (cm) | RPE (cm/frame) | RPE (deg/frame) | s/frame |"
     assert header in table
     assert 0.0 < row["rpe_trans_cm"] < 1.0 and 0.0 < row["rpe_rot_deg"] < 1.0
     assert f"| {row['method']} | {row['ate_rmse_cm']:.2f} |" in table
