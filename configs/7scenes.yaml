@@ -2,6 +2,15 @@
 # 7-Scenes has no semantic labels, so no semantic channels are optimised.
 # Handheld Kinect motion: the previous pose is tried as a start next to the constant-velocity guess
 # (tracking.zero_velocity_fallback; without it tracking lost redkitchen at frame 40 at 320x240).
+# Kinect depth (noisy, flying pixels at object boundaries, colour not registered to it): the map keeps
+# SplaTAM's densification and depth weight instead of the defaults tuned on exact synthetic depth. On
+# redkitchen at 320x240 with the defaults (edge radius 0.5, densify below silhouette 0.97, mapping depth
+# weight 2) ATE was 1.09 / 2.76 cm after 60 / 100 frames, with these settings 0.60 / 1.66 cm.
+mapping:
+  depth_weight: 1.0
+densify:
+  edge_radius_scale: 1.0
+  silhouette_threshold: 0.5
 tracking:
   zero_velocity_fallback: true
 semantics:
