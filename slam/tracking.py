@@ -241,6 +241,7 @@ def _track_lm(
         channel_deltas = torch.tensor(
             [config.color_weight * config.lm_huber_color] * 3 + [config.depth_weight * config.lm_huber_depth],
             dtype=torch.float64,
+            device=r0.device,
         ).clamp(min=1e-12)
         damping = config.lm_damping
         while iterations < config.lm_iterations and int(mask.sum()) >= 6:
