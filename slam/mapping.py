@@ -84,6 +84,7 @@ def mapping_loss(
     iteration_in_round: int,
     backend: str,
     prior_regularizer_weight: float = 0.0,
+    generator: torch.Generator | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     semantics = semantic_loss is not None and view.targets is not None
     out = gmap.render(camera, view.world_to_camera, semantics=semantics, backend=backend)
@@ -100,7 +101,9 @@ def mapping_loss(
         total = total + prior_regularizer_weight * regularizer
         parts["prior_reg"] = regularizer.detach()
     if semantics:
-        sem, sem_parts = semantic_loss(out.features, view.targets, iteration_in_round=iteration_in_round)
+        sem, sem_parts = semantic_loss(
+            out.features, view.targets, iteration_in_round=iteration_in_round, generator=generator
+        )
         total = total + semantic_weight * sem
         parts["semantic"] = sem.detach()
     parts["total"] = total.detach()
@@ -137,7 +140,7 @@ def optimize_map(
         view = views[pick]
         loss, parts = mapping_loss(
             gmap, view, camera, config, semantic_loss, semantic_weight, iteration, backend,
-            prior_regularizer_weight=regularizer_weight,
+            prior_regularizer_weight=regularizer_weight, generator=generator,
         )  # fmt: skip
         if not torch.isfinite(loss):
             terms = ", ".join(f"{k}={float(v):.4g}" for k, v in parts.items())

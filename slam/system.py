@@ -370,8 +370,8 @@ class SlamSystem:
 
     # ----- checkpoints -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Everything needed to continue exactly: map + optimiser, decoder, poses, keyframes, RNG states
-        (loading also restores torch's global generator)."""
+        """Everything needed to continue exactly: map + optimiser, decoder, poses, keyframes, the system's
+        generator (the only random source of a run: torch's global generator is never used)."""
         return {
             "version": STATE_VERSION,
             "config": self.config.to_dict(),
@@ -386,8 +386,6 @@ class SlamSystem:
             "keyframes": [_keyframe_state(kf) for kf in self.keyframes],
             "scene_radius": self.scene_radius,
             "generator": self.generator.get_state(),
-            # The semantic loss subsamples pixels with torch's global generator.
-            "torch_rng": torch.random.get_rng_state(),
             "reported_unknown_ids": sorted(self.reported_unknown_ids),
             "last_alignment": list(self.last_alignment),
         }
@@ -416,7 +414,6 @@ class SlamSystem:
         self.keyframes = [_keyframe_from_state(kf, self.device) for kf in state["keyframes"]]
         self.scene_radius = float(state["scene_radius"])
         self.generator.set_state(state["generator"])
-        torch.random.set_rng_state(state["torch_rng"])
         self.reported_unknown_ids = set(state["reported_unknown_ids"])
         self.last_alignment = tuple(float(v) for v in state.get("last_alignment", (1.0, 0.0)))
 

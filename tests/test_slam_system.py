@@ -111,11 +111,28 @@ def test_checkpoint_continues_identically(frames: list[Frame]) -> None:
     restored = make_system("binary", changes)
     restored.load_state_dict(torch.load(buffer, weights_only=True))  # plain tensors and containers only
     assert restored.frames_processed == 4
+    torch.manual_seed(12345)  # a resumed process starts with another global RNG state
     for frame in frames[4:7]:
         restored.process(frame)
     assert np.array_equal(system.trajectory().poses, restored.trajectory().poses)
     for name, value in system.map.params.items():
         assert torch.equal(value, restored.map.params[name]), name
+
+
+def test_a_run_does_not_depend_on_the_global_random_state(frames: list[Frame]) -> None:
+    """Two processes with the same config give the same run: only the system's own generator is random
+    (the inter-level term's pixel subsample once drew from torch's global generator)."""
+    changes = {"mapping": {"iterations": 18}, "semantics": {"loss": {"inter_max_pixels": 500}}}
+    runs = []
+    for global_seed in (1, 2):
+        torch.manual_seed(global_seed)
+        system = make_system("onehot", changes)
+        for frame in frames[:3]:
+            system.process(frame)
+        runs.append(system)
+    assert np.array_equal(runs[0].trajectory().poses, runs[1].trajectory().poses)
+    for name, value in runs[0].map.params.items():
+        assert torch.equal(value, runs[1].map.params[name]), name
 
 
 def test_checkpoint_from_another_codec_is_rejected(frames: list[Frame]) -> None:

@@ -131,6 +131,7 @@ class SemanticLoss(nn.Module):
         targets: SemanticTargets,  # from codec.encode(labels [*S])
         iteration_in_round: int,
         mask: Tensor | None = None,  # [*S] bool: pixels allowed to contribute
+        generator: torch.Generator | None = None,  # CPU generator of the inter-level pixel subsample
     ) -> tuple[Tensor, dict[str, Tensor]]:  # (total scalar, detached parts)
         zero = embedding.reshape(-1)[:0].sum()  # exactly 0, connected to the graph
         if self.codec.dim == 0:
@@ -140,7 +141,7 @@ class SemanticLoss(nn.Module):
         level_terms = self._intra_terms(embedding, targets.levels, use, zero)
         intra = sum(level_terms, zero)
         inter_weight = self.inter_weight_at(iteration_in_round)
-        inter = self._inter_term(embedding, targets.flat, use, zero) if inter_weight > 0 else zero
+        inter = self._inter_term(embedding, targets.flat, use, zero, generator) if inter_weight > 0 else zero
         total = self.config.intra_weight * intra + inter_weight * inter
         parts = {"intra": intra.detach(), "inter": inter.detach()}
         for level, term in enumerate(level_terms):
@@ -188,12 +189,16 @@ class SemanticLoss(nn.Module):
                 terms.append((bce * use).sum() / count)
         return terms
 
-    def _inter_term(self, embedding: Tensor, flat: Tensor, use: Tensor, zero: Tensor) -> Tensor:
+    def _inter_term(
+        self, embedding: Tensor, flat: Tensor, use: Tensor, zero: Tensor, generator: torch.Generator | None
+    ) -> Tensor:
         index = use.reshape(-1).nonzero().squeeze(1)
         if index.numel() == 0:
             return zero
         limit = self.config.inter_max_pixels
         if limit is not None and index.numel() > limit:
-            index = index[torch.randperm(index.numel(), device=index.device)[:limit]]
+            # Drawn on the CPU from the caller's generator: a run must not depend on torch's global RNG.
+            pick = torch.randperm(index.numel(), generator=generator)[:limit].to(index.device)
+            index = index[pick]
         features = embedding.reshape(self.codec.dim, -1).index_select(1, index).T  # [P, dim]
         return F.cross_entropy(self.decoder(features), flat.reshape(-1).index_select(0, index))
