@@ -302,6 +302,100 @@ def test_undistortion_keeps_principal_point_and_moves_edges():
     assert 0 < d1[24, 5] < 5
 
 
+def _checker_seen_by(cam: Camera, plane_z: float, camera_x: float) -> np.ndarray:  # [H, W, 3] uint8
+    """A camera `camera_x` metres right of the origin looking at a 20 cm checkerboard on z = plane_z."""
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+    x = (u - cam.cx) / cam.fx * plane_z + camera_x
+    y = (v - cam.cy) / cam.fy * plane_z
+    bright = (np.floor(x / 0.2) + np.floor(y / 0.2)) % 2 == 1
+    return np.repeat(np.where(bright, 220, 30)[..., None], 3, axis=-1).astype(np.uint8)
+
+
+def test_colour_registration_moves_colour_into_the_depth_camera():
+    """A checkerboard seen by a wider colour camera 3 cm to the right, registered to the depth camera,
+    matches the checkerboard the depth camera sees itself."""
+    depth_cam = Camera(60.0, 60.0, 39.5, 29.5, 80, 60)
+    color_cam = Camera(52.0, 52.0, 40.0, 30.0, 80, 60)
+    depth_to_color = np.eye(4)
+    depth_to_color[0, 3] = -0.03  # the colour camera sits at x = +3 cm in depth-camera coordinates
+    registration = images.ColorRegistration(color_cam, depth_to_color)
+    depth = np.full((60, 80), 1.2, dtype=np.float32)
+    expected = _checker_seen_by(depth_cam, 1.2, 0.0)
+    unregistered = _checker_seen_by(color_cam, 1.2, 0.03)
+    registered = images.register_color_to_depth(unregistered, depth, depth_cam, registration)
+
+    def wrong(image: np.ndarray) -> float:  # fraction of pixels more than half the contrast off
+        return float(np.mean(np.abs(image.astype(np.int64) - expected) > 95))
+
+    assert wrong(unregistered) > 0.4
+    assert wrong(registered) < 0.07  # measured 0.053: bilinear blends on the squares' edges
+    # Pixels without depth take the frame's median depth, here the plane's: the same answer.
+    holes = depth.copy()
+    holes[10:20, 10:30] = 0.0
+    np.testing.assert_array_equal(
+        images.register_color_to_depth(unregistered, holes, depth_cam, registration), registered
+    )
+    same = images.ColorRegistration(depth_cam, np.eye(4))
+    np.testing.assert_array_equal(images.register_color_to_depth(expected, depth, depth_cam, same), expected)
+    # No depth at all: points at infinity, only the intrinsics matter (the baseline shifts nothing).
+    at_infinity = images.register_color_to_depth(
+        _checker_seen_by(color_cam, 1.2, 0.0), np.zeros_like(depth), depth_cam, registration
+    )
+    assert wrong(at_infinity) < 0.07
+
+
+def test_sevenscenes_registers_colour_unless_told_not_to(tmp_path):
+    seven = tmp_path / "seq-01"
+    ramp = np.broadcast_to(np.linspace(0, 255, 640)[None, :, None], (480, 640, 3))  # grey level = column
+    for i in range(2):
+        write_color(seven / f"frame-{i:06d}.color.png", np.round(ramp))
+        write_u16(seven / f"frame-{i:06d}.depth.png", np.full((480, 640), 1500))
+    from slam.data.sevenscenes import DEPTH_TO_COLOR, open_sevenscenes
+
+    quantum = 639 / 255 / 2  # half a step of the 8-bit ramp, in columns
+    unregistered = open_sevenscenes(seven, register_color=False).frame(1).color[0, 240].numpy() * 639
+    np.testing.assert_allclose(unregistered, np.arange(640), atol=quantum + 1e-3)
+    # The colour camera is wider (525 vs 585 px) and 2.56 cm to the right: on a wall 1.5 m away column u of
+    # the depth camera (row 240) is column `seen` of the colour camera.
+    registered = open_sequence(seven, format="7scenes").frame(1).color[0, 240].numpy() * 639
+    columns = np.arange(640)
+    points = np.stack([(columns - 320) / 585 * 1.5, np.zeros(640), np.full(640, 1.5), np.ones(640)])
+    in_color = DEPTH_TO_COLOR @ points
+    seen = in_color[0] / in_color[2] * 525 + 320
+    assert seen[0] > 15 and seen[-1] < 605  # 19 and 38 columns of misregistration at the borders
+    np.testing.assert_allclose(registered[5:-5], seen[5:-5], atol=2 * quantum)  # staircase, resampled
+    override = tmp_path / "intrinsics.txt"
+    override.write_text("585 0 320\n0 585 240\n0 0 1\n")
+    assert open_sequence(seven, format="7scenes", intrinsics=override).color_registration is None
+
+
+@pytest.mark.skipif(not SEVEN_SCENES.is_dir(), reason="real 7-Scenes redkitchen not present")
+def test_registered_sevenscenes_colour_agrees_across_frames_under_ground_truth():
+    """Warp frame 110 into frame 100 with the GT poses and depth: registration must cut the colour error."""
+    from slam.data.sevenscenes import open_sevenscenes
+
+    def photometric_error(sequence) -> float:
+        a, b = sequence.frame(0), sequence.frame(1)
+        cam = sequence.camera
+        rows = torch.arange(cam.height, dtype=torch.float64)
+        v, u = torch.meshgrid(rows, torch.arange(cam.width, dtype=torch.float64), indexing="ij")
+        z = a.depth[0].double()
+        x, y = (u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z
+        points = torch.stack([x, y, z, torch.ones_like(z)], -1)
+        in_b = points @ (torch.linalg.inv(b.pose) @ a.pose).T
+        ub = in_b[..., 0] / in_b[..., 2] * cam.fx + cam.cx
+        vb = in_b[..., 1] / in_b[..., 2] * cam.fy + cam.cy
+        grid = torch.stack([(2 * ub + 1) / cam.width - 1, (2 * vb + 1) / cam.height - 1], -1)[None]
+        warped = torch.nn.functional.grid_sample(b.color[None].double(), grid, align_corners=False)[0]
+        inside = (z > 0) & (ub > 2) & (ub < cam.width - 3) & (vb > 2) & (vb < cam.height - 3)
+        return float((warped - a.color.double()).abs().mean(0)[inside].mean())
+
+    frames = slice(100, 111, 10)
+    raw = photometric_error(open_sevenscenes(SEVEN_SCENES, (320, 240), frames, register_color=False))
+    registered = photometric_error(open_sevenscenes(SEVEN_SCENES, (320, 240), frames))
+    assert registered < 0.7 * raw  # measured 0.0241 vs 0.0437
+
+
 # ---------------------------------------------------------------------------------------------- tum
 def test_tum_association_poses_and_intrinsics(tmp_path, caplog):
     root = make_tum(tmp_path / "rgbd_dataset_freiburg3_fake")

@@ -2,7 +2,7 @@
 
 A loader only finds files and poses (a list of `FrameRecord`) and the native camera; `Sequence` does
 the rest the same way for every format: frame selection, lazy image reading, invalid-depth handling,
-undistortion, resizing to the processing resolution and the size checks.
+undistortion, colour-to-depth registration, resizing to the processing resolution and the size checks.
 
 Conventions: colour float32 [3, H, W] in [0, 1]; depth float32 [1, H, W] in metres with 0 where
 invalid; labels int64 [H, W] with the dataset's own class ids (0 = void); poses camera-to-world
@@ -75,6 +75,7 @@ class Sequence:
         frames: slice | None = None,
         resize_inputs: bool = False,
         distortion: tuple[float, ...] | None = None,
+        color_registration: images.ColorRegistration | None = None,
     ) -> None:
         self.name = name
         self.format = format
@@ -82,6 +83,7 @@ class Sequence:
         self.native_camera = native_camera
         self.depth_scale = float(depth_scale)
         self.distortion = distortion
+        self.color_registration = color_registration
         self._resize_inputs = resize_inputs
         self._resolution = None if resolution is None else check_resolution(resolution)
         self.camera = native_camera if self._resolution is None else native_camera.resized(*self._resolution)
@@ -117,11 +119,13 @@ class Sequence:
     def with_intrinsics(self, native_camera: Camera) -> Sequence:
         """The same frames seen through other native intrinsics (e.g. a user's calibration file).
 
-        The images are then taken as undistorted pinhole images: any built-in distortion model is dropped.
+        The images are then taken as undistorted pinhole images with colour registered to depth: any built-in
+        distortion model and colour registration are dropped.
         """
         other = copy.copy(self)
         other.native_camera = native_camera
         other.distortion = None
+        other.color_registration = None
         other.camera = native_camera if self._resolution is None else native_camera.resized(*self._resolution)
         other._check_image_sizes(other._records[0])
         return other
@@ -155,6 +159,8 @@ class Sequence:
         labels = None if record.label_path is None else images.read_labels(record.label_path)
         if self.distortion is not None:
             color, depth = images.undistort(color, depth, self.native_camera, self.distortion)
+        if self.color_registration is not None:
+            color = images.register_color_to_depth(color, depth, self.native_camera, self.color_registration)
         cam = self.camera
         color_t = images.resize_color(images.color_to_tensor(color), cam.width, cam.height)
         depth_t = torch.from_numpy(images.resize_nearest(depth, cam.width, cam.height))[None]

@@ -1,4 +1,4 @@
-"""Image reading, invalid-depth handling, resizing and undistortion.
+"""Image reading, invalid-depth handling, resizing, undistortion and colour-to-depth registration.
 
 Resizing follows the pixel-centre convention (pixel j covers [j - 0.5, j + 0.5] and its centre maps to
 (j + 0.5) s - 0.5), the same rule `Camera.resized` applies to the intrinsics:
@@ -12,6 +12,7 @@ Resizing follows the pixel-centre convention (pixel j covers [j - 0.5, j + 0.5] 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -174,3 +175,50 @@ def undistort(
     depth_out = np.zeros_like(depth)
     depth_out[inside] = depth[iv[inside], iu[inside]]
     return color_out, depth_out
+
+
+@dataclass(frozen=True)
+class ColorRegistration:
+    """Where the colour camera sits relative to the depth camera of an unregistered RGB-D sensor."""
+
+    color_camera: Camera  # intrinsics of the colour images at their native size
+    depth_to_color: np.ndarray  # [4, 4] rigid transform from depth-camera to colour-camera coordinates
+
+
+def register_color_to_depth(
+    color: np.ndarray,  # [Hc, Wc, 3] uint8, seen by registration.color_camera
+    depth: np.ndarray,  # [H, W] float32 metres, 0 = invalid, seen by depth_camera
+    depth_camera: Camera,
+    registration: ColorRegistration,
+) -> np.ndarray:  # [H, W, 3] uint8: the colour of each depth pixel
+    """Resample the colour image onto the depth camera's pixel grid (bilinear).
+
+    Each depth pixel is lifted to 3D with its depth, moved into the colour camera and projected there.
+    Pixels without depth use the median depth of the frame (the parallax of a few centimetres of
+    baseline changes little with the exact depth); a frame without any depth uses points at infinity,
+    where only the rotation and the intrinsics matter. Pixels landing outside the colour image take the
+    nearest border colour.
+    """
+    height, width = depth.shape
+    v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
+    x = (u - depth_camera.cx) / depth_camera.fx
+    y = (v - depth_camera.cy) / depth_camera.fy
+    rays = np.stack([x, y, np.ones_like(u)], -1)  # [H, W, 3]
+    valid = depth > 0
+    rotation = registration.depth_to_color[:3, :3]
+    translation = registration.depth_to_color[:3, 3]
+    if valid.any():
+        z = np.where(valid, depth, np.median(depth[valid])).astype(np.float64)
+        points = (rays * z[..., None]) @ rotation.T + translation
+    else:
+        points = rays @ rotation.T
+    cam = registration.color_camera
+    src_u = points[..., 0] / points[..., 2] * cam.fx + cam.cx
+    src_v = points[..., 1] / points[..., 2] * cam.fy + cam.cy
+    color_height, color_width = color.shape[:2]
+    grid = torch.from_numpy(
+        np.stack([(2.0 * src_u + 1.0) / color_width - 1.0, (2.0 * src_v + 1.0) / color_height - 1.0], -1)
+    )
+    color_t = torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1)[None].double()
+    sampled = F.grid_sample(color_t, grid[None], mode="bilinear", padding_mode="border", align_corners=False)
+    return sampled[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()

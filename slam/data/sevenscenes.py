@@ -7,15 +7,25 @@ Layout (other files are ignored):
     <seq>/frame-%06d.pose.txt          optional 4x4 camera-to-world
     <seq>/camera-intrinsics.txt        optional 3x3 matrix, here or in the parent folder
 
-Without an intrinsics file the published values apply: fx = fy = 585, cx = 320, cy = 240. The sequences
-have no timestamps; frame i gets i / 30 s. Depth and colour are not perfectly registered (a known
-property of the dataset, left as is).
+Without an intrinsics file the published depth-camera values apply: fx = fy = 585, cx = 320, cy = 240.
+The sequences have no timestamps; frame i gets i / 30 s.
+
+The colour images come from the Kinect's other camera (fx = fy = 525, about 2.6 cm to the side) and are
+not registered to depth: taken as seen by the depth camera they are 11 % too wide, up to 30 pixels off
+at the image border. The loader registers colour to depth (`register_color`, on by default) with the
+Kinect calibration that the 7-Scenes relocalisation works use (DSAC*, ACE: colour focal length 525 and
+the depth-to-colour transform of the LIRIS Kinect calibration), so processing happens in the depth
+camera, whose poses the ground truth gives. Under the ground-truth poses this halves the photometric
+error between frames 10 apart (redkitchen, 640x480: mean |I| 0.030 -> 0.015 at frames 10/20). An
+intrinsics override (`Sequence.with_intrinsics`) takes the images as registered already.
 """
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
+
+import numpy as np
 
 from slam.data import images
 from slam.data.frames import (
@@ -32,7 +42,18 @@ from slam.render.camera import Camera
 
 DEPTH_SCALE = 1000.0
 FPS = 30.0
-DEFAULT_INTRINSICS = (585.0, 585.0, 320.0, 240.0)  # fx fy cx cy
+DEFAULT_INTRINSICS = (585.0, 585.0, 320.0, 240.0)  # fx fy cx cy of the depth camera
+# The colour camera at 640x480 and the depth-to-colour transform (metres), from the LIRIS Kinect calibration
+# (projet.liris.cnrs.fr/voir/activities-dataset/kinect-calibration.html) as the 7-Scenes works apply it.
+COLOR_CAMERA = Camera(525.0, 525.0, 320.0, 240.0, 640, 480)
+DEPTH_TO_COLOR = np.array(
+    [
+        [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
+        [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
+        [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 
 _COLOR = re.compile(r"frame-(\d+)\.color\.(?:png|jpg|jpeg)", re.IGNORECASE)
 _DEPTH = re.compile(r"frame-(\d+)\.depth\.png", re.IGNORECASE)
@@ -47,6 +68,7 @@ def open_sevenscenes(
     root: Path,
     resolution: tuple[int, int] | None = None,
     frames: slice | None = None,
+    register_color: bool = True,
 ) -> Sequence:
     colors = indexed_files(root, _COLOR)
     depths = indexed_files(root, _DEPTH)
@@ -81,6 +103,15 @@ def open_sevenscenes(
         records=records,
         resolution=resolution,
         frames=frames,
+        color_registration=_registration(native) if register_color else None,
+    )
+
+
+def _registration(depth_camera: Camera) -> images.ColorRegistration:
+    """The colour camera at the sequence's image size (the images share the depth image's size)."""
+    return images.ColorRegistration(
+        color_camera=COLOR_CAMERA.resized(depth_camera.width, depth_camera.height),
+        depth_to_color=DEPTH_TO_COLOR,
     )
 
 
