@@ -2,7 +2,7 @@
 # 7-Scenes has no semantic labels, so no semantic channels are optimised.
 # Handheld Kinect motion: the previous pose is tried as a start next to the constant-velocity guess
 # (tracking.zero_velocity_fallback; without it tracking lost redkitchen at frame 40 at 320x240).
-# Kinect depth (noisy, flying pixels at object boundaries, colour not registered to it): the map keeps
+# Kinect depth (noisy, flying pixels at object boundaries; the loader registers colour to it): the map keeps
 # SplaTAM's densification and depth weight instead of the defaults tuned on exact synthetic depth. On
 # redkitchen at 320x240 with the defaults (edge radius 0.5, densify below silhouette 0.97, mapping depth
 # weight 2) ATE was 1.09 / 2.76 cm after 60 / 100 frames, with these settings 0.60 / 1.66 cm.

@@ -2,7 +2,7 @@
 # TUM has no semantic labels, so no semantic channels are optimised.
 # Handheld Kinect motion: the previous pose is tried as a start next to the constant-velocity guess
 # (tracking.zero_velocity_fallback; without it tracking lost redkitchen at frame 40 at 320x240).
-# Kinect depth (noisy, flying pixels at object boundaries, colour not registered to it): the map keeps
+# Kinect depth (noisy, flying pixels at object boundaries; TUM registers it to colour): the map keeps
 # SplaTAM's densification and depth weight instead of the defaults tuned on exact synthetic depth, as the
 # 7scenes preset does (measured there on the same sensor; no TUM data here to measure on).
 mapping:

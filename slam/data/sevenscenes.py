@@ -11,13 +11,14 @@ Without an intrinsics file the published depth-camera values apply: fx = fy = 58
 The sequences have no timestamps; frame i gets i / 30 s.
 
 The colour images come from the Kinect's other camera (fx = fy = 525, about 2.6 cm to the side) and are
-not registered to depth: taken as seen by the depth camera they are 11 % too wide, up to 30 pixels off
+not registered to depth: taken as seen by the depth camera they are 11 % too wide, 19-38 pixels off
 at the image border. The loader registers colour to depth (`register_color`, on by default) with the
 Kinect calibration that the 7-Scenes relocalisation works use (DSAC*, ACE: colour focal length 525 and
 the depth-to-colour transform of the LIRIS Kinect calibration), so processing happens in the depth
-camera, whose poses the ground truth gives. Under the ground-truth poses this halves the photometric
-error between frames 10 apart (redkitchen, 640x480: mean |I| 0.030 -> 0.015 at frames 10/20). An
-intrinsics override (`Sequence.with_intrinsics`) takes the images as registered already.
+camera, whose poses the ground truth gives. Warping frames into the frame 10 earlier with the ground-truth
+poses, this cuts the mean colour error by 28-49 % (redkitchen, 640x480: 0.030 -> 0.015 at frames 10/20,
+0.048 -> 0.026 at 100/110). An intrinsics override (`Sequence.with_intrinsics`) takes the images as
+registered already.
 """
 
 from __future__ import annotations
