@@ -6,6 +6,10 @@
 # SplaTAM's densification and depth weight instead of the defaults tuned on exact synthetic depth. On
 # redkitchen at 320x240 with the defaults (edge radius 0.5, densify below silhouette 0.97, mapping depth
 # weight 2) ATE was 1.09 / 2.76 cm after 60 / 100 frames, with these settings 0.60 / 1.66 cm.
+# Tracking gets up to 16 LM iterations (default 8; LM averaged 7.15 of 8 per frame here). On redkitchen at
+# 320x240 with registered colour, ATE after 100 / 150 / 200 frames was 1.52 / 2.32 / 3.55 cm with 8 and
+# 1.06 / 1.81 / 3.05 cm with 16; converging further lets the older map pull the camera back where it was
+# first mapped.
 mapping:
   depth_weight: 1.0
 densify:
@@ -13,6 +17,7 @@ densify:
   silhouette_threshold: 0.5
 tracking:
   zero_velocity_fallback: true
+  lm_iterations: 16
 semantics:
   codec: none
 run:

@@ -12,6 +12,7 @@ densify:
   silhouette_threshold: 0.5
 tracking:
   zero_velocity_fallback: true
+  lm_iterations: 16  # as the 7scenes preset (same sensor, handheld)
 semantics:
   codec: none
 run:
