@@ -163,12 +163,7 @@ def undistort(
     xd, yd = distort_points((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, distortion)
     src_u = xd * camera.fx + camera.cx
     src_v = yd * camera.fy + camera.cy
-    grid = torch.from_numpy(
-        np.stack([(2.0 * src_u + 1.0) / width - 1.0, (2.0 * src_v + 1.0) / height - 1.0], -1)
-    )
-    color_t = torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1)[None].double()
-    sampled = F.grid_sample(color_t, grid[None], mode="bilinear", padding_mode="border", align_corners=False)
-    color_out = sampled[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+    color_out = sample_color(color, src_u, src_v)
     iu = np.floor(src_u + 0.5).astype(np.int64)
     iv = np.floor(src_v + 0.5).astype(np.int64)
     inside = (iu >= 0) & (iu < width) & (iv >= 0) & (iv < height)
@@ -215,9 +210,17 @@ def register_color_to_depth(
     cam = registration.color_camera
     src_u = points[..., 0] / points[..., 2] * cam.fx + cam.cx
     src_v = points[..., 1] / points[..., 2] * cam.fy + cam.cy
-    color_height, color_width = color.shape[:2]
+    return sample_color(color, src_u, src_v)
+
+
+def sample_color(
+    color: np.ndarray,  # [h, w, 3] uint8
+    src_u: np.ndarray,  # [H, W] float64 source column of each output pixel
+    src_v: np.ndarray,  # [H, W] float64 source row
+) -> np.ndarray:  # [H, W, 3] uint8, bilinear; sources outside the image take the nearest border colour
+    height, width = color.shape[:2]
     grid = torch.from_numpy(
-        np.stack([(2.0 * src_u + 1.0) / color_width - 1.0, (2.0 * src_v + 1.0) / color_height - 1.0], -1)
+        np.stack([(2.0 * src_u + 1.0) / width - 1.0, (2.0 * src_v + 1.0) / height - 1.0], -1)
     )
     color_t = torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1)[None].double()
     sampled = F.grid_sample(color_t, grid[None], mode="bilinear", padding_mode="border", align_corners=False)
