@@ -116,6 +116,15 @@ class MappingConfig:
     """Adam steps per mapping round (Hier-SLAM: 60 on a GPU; 20 fits the 3 s/frame CPU budget at 160x120)."""
     first_frame_iterations: int = 100
     """Adam steps on the first frame, which has no map to start from."""
+    final_iterations: int = 500
+    """Adam steps of the final refinement after the last frame, each on one processed frame drawn at random
+    and seen from its estimated pose (monocular: on the keyframes, whose depth targets are the aligned
+    priors); poses stay fixed. A round optimises the current frame and a window of keyframes only, so the
+    views between keyframes keep whatever later rounds did to them. On the synthetic room (160x120, 100
+    frames, one-hot) depth L1 went 1.033 -> 0.998 / 0.967 / 0.942 / 0.910 cm after 100 / 200 / 400 / 800
+    steps over all frames, and to 1.007 / 0.998 / 0.992 / 0.969 cm over the keyframes alone (58 ms per
+    step there); a whole run with the 500 default: depth L1 0.935 cm, PSNR 31.04 dB, leaf mIoU 96.39 %
+    (1.033, 30.30, 95.12 without), 62 s on a busy 2-core machine. 0 turns it off."""
     depth_weight: float = 2.0
     """w3: weight of the L1 depth term over valid GT depth (SplaTAM: 1.0). Measured on the synthetic room
     (160x120, 30 frames, one-hot, densify silhouette threshold 0.97): depth L1 1.07 cm at 1.0, 0.95 cm at
@@ -135,7 +144,9 @@ class MappingConfig:
 
     def __post_init__(self) -> None:
         _check_positive(self, "iterations", "means_lr", "log_radii_lr", "opacity_lr", "color_lr")
-        _check_non_negative(self, "first_frame_iterations", "depth_weight", "color_weight")
+        _check_non_negative(
+            self, "first_frame_iterations", "final_iterations", "depth_weight", "color_weight"
+        )
         _check_unit_interval(self, "ssim_weight")
 
 

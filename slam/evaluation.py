@@ -23,7 +23,7 @@ mIoU null, images smaller than the 11-pixel SSIM window -> SSIM null):
     depth_l1_cm, psnr, psnr_splatam, ssim, ms_ssim, miou (leaf level, percent), miou_levels (root first),
     gaussians, params_mb, semantic_params_mb, decoder_params_mb (MB = 2**20 bytes of float32 parameters),
     plus the `timing` entries (tracking_ms_per_iter, mapping_ms_per_iter, tracking_iters_per_frame,
-    mapping_iters_per_frame, s_per_frame, wall_s).
+    mapping_iters_per_frame, s_per_frame, refine_iterations, refine_s, wall_s).
 """
 
 from __future__ import annotations

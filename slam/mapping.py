@@ -18,7 +18,7 @@ A non-finite loss raises `MappingDivergedError` before the step is applied, so t
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -124,12 +124,15 @@ def optimize_map(
     frame_index: int,
     backend: str,
     prior: MonoConfig | None = None,
+    on_step: Callable[[], None] | None = None,
 ) -> MappingStats:
     """`iterations` Adam steps on the map, each on a random view of `views`; with `prior` (monocular), the
-    views' prior scales and shifts are optimised too (Adam state per round) and their depths refreshed."""
+    views' prior scales and shifts are optimised too (Adam state per round) and their depths refreshed.
+    `views` is only indexed (and, with `prior`, iterated), so it may build each view when asked for it;
+    `on_step` is called after every step (progress bars)."""
     started = time.perf_counter()
     sums: dict[str, float] = {}
-    aligned = [view for view in views if view.scale_shift is not None]
+    aligned = [] if prior is None else [view for view in views if view.scale_shift is not None]
     prior_optimizer = None
     if prior is not None and aligned:
         parameters = [p for view in aligned for p in view.scale_shift.parameters()]
@@ -159,6 +162,8 @@ def optimize_map(
                 optimizer.step()
         for key, value in parts.items():
             sums[key] = sums.get(key, 0.0) + float(value)
+        if on_step is not None:
+            on_step()
     for view in aligned:
         view.refresh_depth()
     losses = {key: value / max(iterations, 1) for key, value in sums.items()}

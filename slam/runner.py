@@ -62,6 +62,7 @@ RUN_KEYS = (
 MACHINE_KEYS = ("backend", "device")
 INTERRUPTED_EXIT = 130
 CHECKPOINT_KEYS = ("config", "data", "tree", "codec", "frames_done", "timing")
+REFINED = "refined"  # checkpoint entry: SlamSystem.refined_state() after the final refinement
 
 
 class RunError(TreegenError):
@@ -130,6 +131,8 @@ class RunTiming:
     tracking_iterations: int = 0
     mapping_seconds: float = 0.0
     mapping_iterations: int = 0
+    refine_seconds: float = 0.0  # the final refinement (slam.system.SlamSystem.refine)
+    refine_iterations: int = 0
 
     def add(self, result: FrameResult) -> None:
         self.frame_seconds.append(result.seconds)
@@ -142,7 +145,7 @@ class RunTiming:
 
     def summary(self) -> dict[str, float | None]:
         """Flat timing metrics: ms per tracking/mapping iteration, iterations per frame, median s per frame,
-        SLAM wall time."""
+        the final refinement, SLAM wall time (frames + refinement)."""
         frames = len(self.frame_seconds)
         return {
             "tracking_ms_per_iter": _per_iteration(self.tracking_seconds, self.tracking_iterations),
@@ -150,7 +153,9 @@ class RunTiming:
             "tracking_iters_per_frame": self.tracking_iterations / frames if frames else None,
             "mapping_iters_per_frame": self.mapping_iterations / frames if frames else None,
             "s_per_frame": statistics.median(self.frame_seconds) if self.frame_seconds else None,
-            "wall_s": math.fsum(self.frame_seconds),
+            "refine_iterations": self.refine_iterations,
+            "refine_s": self.refine_seconds,
+            "wall_s": math.fsum(self.frame_seconds) + self.refine_seconds,
         }
 
 
@@ -242,6 +247,8 @@ def execute_run(
     (out / METRICS).unlink(missing_ok=True)
     save_run_config(out / CONFIG, config, settings)
     if not _process_frames(system, sequence, settings, timing, out, progress):
+        return INTERRUPTED_EXIT
+    if not _refine(system, sequence, timing, out, progress):
         return INTERRUPTED_EXIT
     metrics = _write_outputs(system, sequence, codec, settings, timing, out)
     print(format_summary(metrics))
@@ -375,6 +382,44 @@ def _process_frames(
     return True
 
 
+def _refine(system: SlamSystem, sequence: Sequence, timing: RunTiming, out: Path, progress: bool) -> bool:
+    """The final refinement, once per set of processed frames; False when stopped by Ctrl-C.
+
+    The checkpoint keeps the state after the last frame, so that --resume can still extend the run exactly
+    as an uninterrupted longer run, and gains the refined map and decoder under REFINED (which
+    `restore_refined` loads for evaluation); a checkpoint that has them is not refined again."""
+    if system.config.mapping.final_iterations == 0:
+        return True
+    path = out / CHECKPOINT
+    state = _read_checkpoint(path)
+    if restore_refined(state, system):
+        return True
+    try:
+        stats = system.refine(sequence, progress)
+    except KeyboardInterrupt:
+        print(
+            f"interrupted during the final refinement: {path} keeps the state after the last frame; "
+            "--resume redoes the refinement"
+        )
+        return False
+    except TreegenError as exc:
+        raise RunError(f"{exc}\nduring the final refinement; {_last_checkpoint_note(out)}") from None
+    timing.refine_seconds, timing.refine_iterations = stats.seconds, stats.iterations
+    state.update({REFINED: system.refined_state(), "timing": asdict(timing)})
+    with atomic_open(path, "wb") as f:
+        torch.save(state, f)
+    return True
+
+
+def restore_refined(checkpoint: dict, system: SlamSystem) -> bool:
+    """Load the refined map and decoder of a finished run's checkpoint into `system` (restored from that
+    checkpoint); False when the checkpoint has none (refinement off, or not run yet)."""
+    if checkpoint.get(REFINED) is None:
+        return False
+    system.load_refined_state(checkpoint[REFINED])
+    return True
+
+
 def _last_checkpoint_note(out: Path) -> str:
     path = out / CHECKPOINT
     if not path.exists():
@@ -481,6 +526,7 @@ SUMMARY_KEYS = (
     ("tracking_ms_per_iter", "tracking ms/iter", "{:.1f}"),
     ("mapping_ms_per_iter", "mapping ms/iter", "{:.1f}"),
     ("s_per_frame", "s/frame (median)", "{:.2f}"),
+    ("refine_s", "final refinement (s)", "{:.1f}"),
     ("wall_s", "SLAM wall time (s)", "{:.1f}"),
 )
 
@@ -511,6 +557,7 @@ __all__ = [
     "CONFIG",
     "METRICS",
     "PRESET_BY_FORMAT",
+    "REFINED",
     "SYNTHETIC_PRESET",
     "TRAJECTORY",
     "RunError",
@@ -520,6 +567,7 @@ __all__ = [
     "execute_run",
     "format_summary",
     "load_run_config",
+    "restore_refined",
     "resolve_preset",
     "resolve_tree",
     "save_checkpoint",

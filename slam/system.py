@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
+from collections.abc import Sequence as SequenceOf
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -155,6 +156,35 @@ class SlamSystem:
                 bar.set_postfix_str(progress_text(result))
         bar.close()
         return self.trajectory()
+
+    def refine(self, sequence: Sequence, progress: bool = True) -> MappingStats:
+        """The final map refinement (`mapping.final_iterations` steps, poses fixed) over the processed frames
+        of `sequence` at their estimated poses, read again from the dataset when drawn (RGB-D), or over the
+        keyframes (monocular: only they hold aligned depth priors); prunes like a mapping round."""
+        if self.frames_processed == 0:
+            raise SlamError("nothing to refine: no frame was processed")
+        views: SequenceOf[Keyframe] = self.keyframes if self.mono else _ProcessedViews(self, sequence)
+        iterations = self.config.mapping.final_iterations
+        bar = tqdm(total=iterations, desc="refine", unit="step", disable=not progress)
+        stats = optimize_map(
+            self.map, views, self.camera, self.config.mapping, iterations, self.generator,
+            semantic_loss=self.semantic_loss, semantic_weight=self.config.semantics.weight,
+            decoder_optimizer=self.decoder_optimizer, frame_index=self.history.frame_indices[-1],
+            backend=self.backend, on_step=bar.update,
+        )  # fmt: skip
+        bar.close()
+        prune(self.map, self.config.prune, self.scene_radius)
+        return stats
+
+    def refined_state(self) -> dict:
+        """What `refine` changes (map and decoder), to store next to the state after the last frame."""
+        decoder = None if self.semantic_loss is None else copy.deepcopy(self.semantic_loss.state_dict())
+        return {"map": self.map.state_dict(), "decoder": decoder}
+
+    def load_refined_state(self, state: dict) -> None:
+        self.map.load_state_dict(state["map"])
+        if self.semantic_loss is not None:
+            self.semantic_loss.load_state_dict(copy.deepcopy(state["decoder"]))
 
     def trajectory(self) -> Trajectory:
         """Estimated camera-to-world poses of every processed frame."""
@@ -416,6 +446,30 @@ class SlamSystem:
         self.generator.set_state(state["generator"])
         self.reported_unknown_ids = set(state["reported_unknown_ids"])
         self.last_alignment = tuple(float(v) for v in state.get("last_alignment", (1.0, 0.0)))
+
+
+class _ProcessedViews(SequenceOf[Keyframe]):
+    """The processed frames of a sequence as mapping views at their estimated poses, each read from the
+    dataset when indexed (holding every frame would cost ~1 MB per 320x240 frame)."""
+
+    def __init__(self, system: SlamSystem, sequence: Sequence) -> None:
+        self.system = system
+        self.sequence = sequence
+
+    def __len__(self) -> int:
+        return self.system.frames_processed
+
+    def __getitem__(self, position: int) -> Keyframe:  # type: ignore[override]
+        frame = self.sequence.frame(position)
+        expected = self.system.history.frame_indices[position]
+        if int(frame.index) != expected:
+            raise SlamError(
+                f"position {position} of the sequence is frame {frame.index}, but the run "
+                f"processed frame {expected} there"
+            )
+        view = self.system._prepare(frame)
+        view.world_to_camera = self.system.history.world_to_camera[position]
+        return view
 
 
 def _keyframe_state(kf: Keyframe) -> dict:

@@ -34,13 +34,15 @@ tracking:
 mapping:
   iterations: 5
   first_frame_iterations: 20
+  final_iterations: 10
 run:
   checkpoint_every: 2
 """
 METRIC_KEYS = {
     "frames", "resolution", "codec", "tree", "ate_rmse_cm", "ate_mean_cm", "ate_splatam_cm",
     "depth_l1_cm", "psnr", "ssim", "miou", "miou_levels", "gaussians", "params_mb", "semantic_params_mb",
-    "decoder_params_mb", "tracking_ms_per_iter", "mapping_ms_per_iter", "s_per_frame", "wall_s",
+    "decoder_params_mb", "tracking_ms_per_iter", "mapping_ms_per_iter", "s_per_frame", "refine_iterations",
+    "refine_s", "wall_s",
 }  # fmt: skip
 POSE_TOLERANCE_M = 1e-6
 
@@ -119,6 +121,11 @@ def test_outputs_exist_and_reopen(straight: Path, workdir: Path) -> None:
     state = torch.load(straight / "checkpoint.pt", weights_only=True)
     assert state["frames_done"] == FRAMES and state["codec"] == "onehot"
     assert state["data"]["path"] == str(settings.data) and state["config"] == config.to_dict()
+    # The state after the last frame (to extend the run) plus the refined map, which map.ply holds.
+    assert metrics["refine_iterations"] == 10 and 0 < metrics["refine_s"] < metrics["wall_s"]
+    assert state["timing"]["refine_iterations"] == 10
+    assert len(state["refined"]["map"]["params"]["means"]) == metrics["gaussians"]
+    assert not torch.equal(state["refined"]["map"]["params"]["colors"], state["map"]["params"]["colors"])
 
 
 def test_resume_extends_a_shorter_run_to_the_straight_trajectory(
@@ -158,6 +165,33 @@ def test_ctrl_c_checkpoints_and_resume_completes(
     monkeypatch.setattr(SlamSystem, "process", original)
     assert slam("run", "--out", out, "--resume", "--quiet") == 0  # data and settings from out/config.yaml
     np.testing.assert_allclose(poses(out), poses(straight), atol=POSE_TOLERANCE_M)
+
+
+def test_ctrl_c_during_the_refinement_keeps_the_last_frame_and_resume_refines(
+    straight: Path,
+    workdir: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    skip_renders: list[list[int]],
+) -> None:
+    out = workdir / "interrupted_refinement"
+
+    def interrupt(self: SlamSystem, sequence, progress):  # noqa: ANN001, ANN202
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(SlamSystem, "refine", interrupt)
+    assert slam(*run_args(workdir, out, "--codec", "onehot")) == 130
+    assert "interrupted during the final refinement" in capsys.readouterr().out
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["frames_done"] == FRAMES and "refined" not in state
+    assert not (out / "metrics.json").exists()
+    monkeypatch.undo()
+    assert slam(*run_args(workdir, out, "--codec", "onehot", "--resume")) == 0
+    metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    expected = json.loads((straight / "metrics.json").read_text(encoding="utf-8"))
+    assert metrics["refine_iterations"] == 10
+    for key in ("depth_l1_cm", "psnr", "miou", "gaussians"):  # the same refined map as the straight run
+        assert metrics[key] == pytest.approx(expected[key], rel=1e-6), key
 
 
 def test_resume_of_a_finished_run_exits_0_without_touching_it(

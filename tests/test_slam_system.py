@@ -135,6 +135,56 @@ def test_a_run_does_not_depend_on_the_global_random_state(frames: list[Frame]) -
         assert torch.equal(value, runs[1].map.params[name]), name
 
 
+class InMemorySequence:
+    """What SlamSystem.refine reads of a Sequence: the i-th selected frame."""
+
+    def __init__(self, frames: list[Frame]) -> None:
+        self.frames = frames
+
+    def frame(self, position: int) -> Frame:
+        return self.frames[position]
+
+
+def depth_errors(system: SlamSystem, frames: list[Frame]) -> np.ndarray:  # [N] mean |D - D_gt| per frame
+    errors = []
+    for i, frame in enumerate(frames):
+        with torch.no_grad():
+            out = system.map.render(system.camera, system.history.world_to_camera[i], semantics=False)
+        valid = frame.depth > 0
+        errors.append(float((out.depth - frame.depth).abs()[valid].mean()))
+    return np.array(errors)
+
+
+def test_final_refinement_sharpens_every_processed_frame(frames: list[Frame]) -> None:
+    # Keyframes every 5: frames 1-4 and 6-9 were only optimised while they were the current frame.
+    system = make_system(changes={"keyframes": {"every": 5}, "mapping": {"final_iterations": 30}})
+    for frame in frames:
+        system.process(frame)
+    poses = system.trajectory().poses
+    before = depth_errors(system, frames)
+    stats = system.refine(InMemorySequence(frames), progress=False)
+    after = depth_errors(system, frames)
+    assert stats.iterations == 30 and set(stats.losses) >= {"depth", "color", "semantic"}
+    # Measured: mean 3.79 -> 3.21 cm, every frame lower (ratios 0.78-0.98).
+    assert after.mean() < 0.92 * before.mean()
+    assert (after < before).all()
+    assert np.array_equal(system.trajectory().poses, poses)  # poses stay fixed
+
+    refined = make_system(changes={"keyframes": {"every": 5}})
+    refined.load_state_dict(system.state_dict())
+    refined.load_refined_state(system.refined_state())
+    np.testing.assert_allclose(depth_errors(refined, frames), after, rtol=1e-6)
+
+
+def test_refinement_reads_the_frames_the_run_processed(frames: list[Frame]) -> None:
+    system = make_system("none", {"mapping": {"first_frame_iterations": 2, "final_iterations": 3}})
+    system.process(frames[0])
+    with pytest.raises(SlamError, match="position 0 of the sequence is frame 4, but the run processed frame 0"):
+        system.refine(InMemorySequence([frames[4]]), progress=False)
+    with pytest.raises(SlamError, match="nothing to refine"):
+        make_system("none").refine(InMemorySequence(frames), progress=False)
+
+
 def test_checkpoint_from_another_codec_is_rejected(frames: list[Frame]) -> None:
     system = make_system("binary", {"mapping": {"first_frame_iterations": 1}})
     system.process(frames[0])

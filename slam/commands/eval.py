@@ -20,7 +20,15 @@ from slam.config import MODES, ConfigError, SlamConfig, override
 from slam.data import Sequence, open_sequence
 from slam.evaluation import evaluate
 from slam.render import Camera
-from slam.runner import CHECKPOINT, CHECKPOINT_KEYS, METRICS, RunTiming, format_summary, system_state
+from slam.runner import (
+    CHECKPOINT,
+    CHECKPOINT_KEYS,
+    METRICS,
+    RunTiming,
+    format_summary,
+    restore_refined,
+    system_state,
+)
 from slam.semantics import SemanticCodec, build_codec
 from slam.system import SlamError, SlamSystem
 from treegen.atomic import atomic_write_text
@@ -115,6 +123,7 @@ def load_run(run_dir: Path, *, backend: str | None = None, device: str | None = 
     try:
         system = SlamSystem(config, Camera(**state["camera"]), codec)
         system.load_state_dict(system_state(state, system))
+        restore_refined(state, system)
     except (SlamError, ValueError, RuntimeError) as exc:
         raise CommandError(f"{path}: cannot restore the run: {exc}") from None
     if system.frames_processed == 0:
