@@ -27,7 +27,10 @@ from treegen.subcommands import build_command_parser, run_command_line
 
 WIDTH, HEIGHT = 40, 30
 # A short final refinement: `slam eval` must evaluate the refined map, not the state after the last frame.
-FAST = {"mapping": {"iterations": 8, "first_frame_iterations": 25, "final_iterations": 20}, "backend": "torch"}
+FAST = {
+    "mapping": {"iterations": 8, "first_frame_iterations": 25, "final_iterations": 20},
+    "backend": "torch",
+}
 KEYS = (
     "frames", "resolution", "codec", "tree", "ate_rmse_cm", "ate_mean_cm", "ate_splatam_cm", "depth_l1_cm",
     "psnr", "ssim", "miou", "miou_levels", "gaussians", "params_mb", "semantic_params_mb",

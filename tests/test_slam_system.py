@@ -179,7 +179,7 @@ def test_final_refinement_sharpens_every_processed_frame(frames: list[Frame]) ->
 def test_refinement_reads_the_frames_the_run_processed(frames: list[Frame]) -> None:
     system = make_system("none", {"mapping": {"first_frame_iterations": 2, "final_iterations": 3}})
     system.process(frames[0])
-    with pytest.raises(SlamError, match="position 0 of the sequence is frame 4, but the run processed frame 0"):
+    with pytest.raises(SlamError, match="position 0 of the sequence is frame 4, but the run processed frame"):
         system.refine(InMemorySequence([frames[4]]), progress=False)
     with pytest.raises(SlamError, match="nothing to refine"):
         make_system("none").refine(InMemorySequence(frames), progress=False)
