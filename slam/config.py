@@ -88,6 +88,15 @@ class TrackingConfig:
     """w1: weight of the L1 depth term (metres)."""
     color_weight: float = 0.5
     """w2: weight of the L1 colour term (summed over RGB)."""
+    odometry_weight: float = 0.0
+    """Weight of a frame-to-frame term next to the map (RGB-D only): the previous frame's valid pixels, at
+    its estimated pose, warped into this frame, with the same w1 / w2 L1 depth and colour residuals against
+    this frame's measurements (dense RGB-D odometry as in Open3D's hybrid term). 0 (default) tracks
+    against the map alone. It helps where the map is still thin or off (new surfaces seen from one view,
+    Kinect edges): there, the map's loss minimum lies off the true motion."""
+    odometry_max_depth_difference: float = 0.07
+    """Warped points whose depth differs from this frame's by more than this (metres; Open3D's
+    max_depth_diff) are occluded or newly seen and leave the odometry term."""
     silhouette_threshold: float = 0.99
     """delta: only pixels whose rendered silhouette exceeds this (and with valid depth) enter the loss."""
     normalize_by_silhouette: bool = True
@@ -99,11 +108,12 @@ class TrackingConfig:
     def __post_init__(self) -> None:
         _check_choice(self, "method", TRACKING_METHODS)
         _check_positive(
-            self, "adam_iterations", "lm_iterations", "rotation_lr", "translation_lr", "lm_fd_step"
-        )
+            self, "adam_iterations", "lm_iterations", "rotation_lr", "translation_lr", "lm_fd_step",
+            "odometry_max_depth_difference",
+        )  # fmt: skip
         _check_non_negative(
             self, "lm_damping", "lm_min_improvement", "lm_huber_color", "lm_huber_depth", "depth_weight",
-            "color_weight", "coarse_levels",
+            "color_weight", "coarse_levels", "odometry_weight",
         )  # fmt: skip
         _check_unit_interval(self, "silhouette_threshold")
 

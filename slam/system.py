@@ -40,7 +40,7 @@ from slam.pose import constant_velocity, invert_pose
 from slam.priors import DepthPrior, ScaleShift
 from slam.render import Camera, resolve_backend
 from slam.semantics import SemanticCodec, SemanticLoss, SemanticTargets
-from slam.tracking import FrozenMap, TrackingResult, TrackingTarget, best_start, track
+from slam.tracking import FrozenMap, OdometryReference, TrackingResult, TrackingTarget, best_start, track
 from treegen.errors import TreegenError
 
 log = logging.getLogger("slam.system")
@@ -130,6 +130,8 @@ class SlamSystem:
                 )
             self._code_vectors = self.codec.code_vectors(s.init_scale).to(self.device)
         self.keyframes: list[Keyframe] = []
+        # RGB-D with tracking.odometry_weight > 0: the last frame, for the frame-to-frame term.
+        self.odometry_reference: OdometryReference | None = None
         self.history = _History()
         self.scene_radius = 0.0
         self.reported_unknown_ids: set[int] = set()
@@ -224,6 +226,8 @@ class SlamSystem:
         is_keyframe = first or self.frames_processed % self.config.keyframes.every == 0
         if is_keyframe:
             self.keyframes.append(view)
+        if self.config.tracking.odometry_weight > 0.0 and not self.mono:
+            self.odometry_reference = OdometryReference.from_view(view.color, view.depth, w2c, self.camera)
         self.history.frame_indices.append(int(frame.index))
         self.history.timestamps.append(float(frame.timestamp))
         self.history.world_to_camera.append(w2c.cpu())
@@ -249,7 +253,7 @@ class SlamSystem:
             candidates = [initial, self.history.world_to_camera[-1]]
             start = best_start(frozen, target, self.camera, candidates, config, self.backend)
         try:
-            result = track(frozen, target, self.camera, start, config, self.backend)
+            result = track(frozen, target, self.camera, start, config, self.backend, self.odometry_reference)
         except FloatingPointError as exc:
             raise SlamError(f"tracking diverged at frame {view.frame_index}: {exc}") from None
         if result.mask_pixels == 0:
@@ -418,7 +422,10 @@ class SlamSystem:
             "generator": self.generator.get_state(),
             "reported_unknown_ids": sorted(self.reported_unknown_ids),
             "last_alignment": list(self.last_alignment),
-        }
+            "odometry_reference": None if self.odometry_reference is None else {
+                k: v.cpu() for k, v in asdict(self.odometry_reference).items()
+            },
+        }  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         if state.get("version") != STATE_VERSION:
@@ -446,6 +453,10 @@ class SlamSystem:
         self.generator.set_state(state["generator"])
         self.reported_unknown_ids = set(state["reported_unknown_ids"])
         self.last_alignment = tuple(float(v) for v in state.get("last_alignment", (1.0, 0.0)))
+        reference = state.get("odometry_reference")
+        self.odometry_reference = None if reference is None else OdometryReference(
+            **{k: v.to(self.device) for k, v in reference.items()}
+        )  # fmt: skip
 
 
 class _ProcessedViews(SequenceOf[Keyframe]):

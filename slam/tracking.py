@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from slam.config import TrackingConfig
-from slam.pose import se3_exp
+from slam.pose import invert_pose, se3_exp
 from slam.render import Camera, rasterize
 
 # LM retries a rejected step this many times with a larger damping before giving up for the frame.
@@ -85,6 +85,63 @@ class TrackingTarget:
     depth: Tensor  # [1, H, W], 0 = invalid
 
 
+@dataclass(frozen=True)
+class OdometryReference:
+    """The previous frame for the frame-to-frame term: its valid-depth pixels as world points (at the
+    frame's estimated pose) with their colours."""
+
+    points: Tensor  # [P, 3] world
+    colors: Tensor  # [P, 3]
+
+    @classmethod
+    def from_view(
+        cls,
+        color: Tensor,  # [3, H, W]
+        depth: Tensor,  # [1, H, W], 0 = invalid
+        world_to_camera: Tensor,  # [4, 4]
+        camera: Camera,
+    ) -> OdometryReference:
+        rows, cols = torch.nonzero(depth[0] > 0, as_tuple=True)
+        z = depth[0, rows, cols].double()
+        x = (cols.double() - camera.cx) / camera.fx * z
+        y = (rows.double() - camera.cy) / camera.fy * z
+        camera_to_world = invert_pose(world_to_camera.double().cpu()).to(z.device)
+        world = torch.stack([x, y, z], dim=1) @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
+        return cls(points=world.to(depth.dtype), colors=color[:, rows, cols].T.contiguous())
+
+
+def odometry_residuals(
+    reference: OdometryReference, world_to_camera: Tensor, target: TrackingTarget, camera: Camera,
+    config: TrackingConfig,
+) -> tuple[Tensor, Tensor]:  # ([4, P] weighted residuals, [P] bool valid)  # fmt: skip
+    """Dense RGB-D odometry residuals of the previous frame's points warped into this frame (Steinbruecker
+    et al. 2011, the photometric + geometric "hybrid" term of Open3D): w_odometry w_color (C(u) - C_prev)
+    per channel and w_odometry w_depth (D(u) - z), with C and D sampled bilinearly at the projection u and
+    z the point's depth in this camera. Valid: in front of the camera, inside the image (the half-pixel
+    border samples the edge pixels), all four depth neighbours valid and |D(u) - z| below `odometry_max_depth_difference` (occlusions, new surfaces)."""
+    w2c = world_to_camera.to(reference.points)
+    points = reference.points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = points[:, 2]
+    safe_z = z.clamp(min=camera.near)
+    u = camera.fx * points[:, 0] / safe_z + camera.cx
+    v = camera.fy * points[:, 1] / safe_z + camera.cy
+    span_u, span_v = max(camera.width - 1, 1), max(camera.height - 1, 1)
+    grid = torch.stack([2.0 * u / span_u - 1.0, 2.0 * v / span_v - 1.0], dim=-1)[None, None]
+    images = torch.cat([target.color, target.depth, (target.depth > 0).to(target.depth.dtype)])
+    sampled = F.grid_sample(
+        images[None], grid.to(images.dtype), mode="bilinear", padding_mode="border", align_corners=True
+    )[0, :, 0]  # [5, P]
+    depth_difference = sampled[3] - z
+    valid = (
+        (z > camera.near) & (u >= -0.5) & (u <= span_u + 0.5) & (v >= -0.5) & (v <= span_v + 0.5)
+        & (sampled[4] > 0.999)
+        & (depth_difference.abs() < config.odometry_max_depth_difference)
+    )  # fmt: skip
+    color_residual = config.color_weight * (sampled[:3] - reference.colors.T)
+    residual = torch.cat([color_residual, config.depth_weight * depth_difference[None]])
+    return config.odometry_weight * residual, valid
+
+
 def weighted_residuals(
     image: Tensor, alpha: Tensor, target: TrackingTarget, config: TrackingConfig
 ) -> Tensor:  # [4, H, W], [H, W] -> [4, H, W]
@@ -114,9 +171,13 @@ def track(
     initial_world_to_camera: Tensor,  # [4, 4] float64
     config: TrackingConfig,
     backend: str = "auto",
+    odometry: OdometryReference | None = None,
 ) -> TrackingResult:
     """Optimise the pose of one frame; the method is `config.method`, coarse to fine when
-    `config.coarse_levels` > 0."""
+    `config.coarse_levels` > 0. With `odometry` (and `config.odometry_weight` > 0) the loss adds the
+    frame-to-frame term of `odometry_residuals` at full resolution."""
+    if config.odometry_weight == 0.0:
+        odometry = None
     started = time.perf_counter()
     initial = initial_world_to_camera.double()
     optimise = _track_lm if config.method == "lm" else _track_adam
@@ -124,7 +185,7 @@ def track(
     for level in range(config.coarse_levels, 0, -1):
         small_map, small_target, small_camera = coarser(frozen, target, camera, 2**level)
         pose, _, level_initial_loss, level_iterations, level_renders, _ = optimise(
-            small_map, small_target, small_camera, pose, config, backend
+            small_map, small_target, small_camera, pose, config, backend, None
         )
         iterations, renders = iterations + level_iterations, renders + level_renders
     if config.coarse_levels > 0:
@@ -133,7 +194,7 @@ def track(
         coarse_initial_loss = float(tracking_loss(image, alpha, target, config))
         renders += 1
     pose, loss, initial_loss, level_iterations, level_renders, mask_pixels = optimise(
-        frozen, target, camera, pose, config, backend
+        frozen, target, camera, pose, config, backend, odometry
     )
     iterations, renders = iterations + level_iterations, renders + level_renders
     if not torch.isfinite(pose).all():
@@ -191,7 +252,7 @@ def coarser(
 
 def _track_adam(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
-    backend: str,
+    backend: str, odometry: OdometryReference | None,
 ) -> tuple[Tensor, float, float, int, int, int]:  # fmt: skip
     rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
@@ -205,6 +266,9 @@ def _track_adam(
         image, alpha = frozen.render(pose, camera, backend)
         mask = loss_mask(alpha, target, config)
         loss = weighted_residuals(image, alpha, target, config).abs()[:, mask].sum()
+        if odometry is not None:
+            odometry_residual, valid = odometry_residuals(odometry, pose, target, camera, config)
+            loss = loss + odometry_residual.abs()[:, valid].sum()
         value = float(loss.detach())
         if not torch.isfinite(loss):
             raise FloatingPointError("tracking loss is not finite")
@@ -224,18 +288,28 @@ def _track_adam(
 
 def _track_lm(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
-    backend: str,
+    backend: str, odometry: OdometryReference | None,
 ) -> tuple[Tensor, float, float, int, int, int]:  # fmt: skip
-    def residuals(pose: Tensor) -> tuple[Tensor, Tensor]:  # ([4, H, W], [H, W] mask)
+    def residuals(pose: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """([4, H, W] map residuals, [H, W] mask, [4, P] odometry residuals, [P] valid); P = 0 without
+        odometry."""
         image, alpha = frozen.render(pose, camera, backend)
-        return weighted_residuals(image, alpha, target, config), loss_mask(alpha, target, config)
+        if odometry is None:
+            odometry_residual, valid = image.new_zeros(4, 0), torch.zeros(0, dtype=torch.bool)
+        else:
+            odometry_residual, valid = odometry_residuals(odometry, pose, target, camera, config)
+        return weighted_residuals(image, alpha, target, config), loss_mask(alpha, target, config), \
+            odometry_residual, valid  # fmt: skip
+
+    def stacked(r: Tensor, o: Tensor, mask: Tensor, valid: Tensor) -> Tensor:  # the LM residual vector
+        return torch.cat([r[:, mask].reshape(-1), o[:, valid].reshape(-1)]).double()
 
     with torch.no_grad():
         pose = initial
-        r0, mask = residuals(pose)
+        r0, mask, o0, valid = residuals(pose)
         renders, iterations = 1, 0
         mask_pixels = int(mask.sum())
-        loss = float(r0.abs()[:, mask].sum())
+        loss = float(stacked(r0, o0, mask, valid).abs().sum())
         initial_loss = loss
         # Per residual channel: the weighted residuals are w_color (C - C_gt) and w_depth (D - D_gt).
         channel_deltas = torch.tensor(
@@ -246,14 +320,17 @@ def _track_lm(
         damping = config.lm_damping
         while iterations < config.lm_iterations and int(mask.sum()) >= 6:
             iterations += 1
-            r_vec = r0[:, mask].reshape(-1).double()
-            huber_deltas = channel_deltas.repeat_interleave(int(mask.sum()))
+            r_vec = stacked(r0, o0, mask, valid)
+            huber_deltas = torch.cat([
+                channel_deltas.repeat_interleave(int(mask.sum())),
+                (config.odometry_weight * channel_deltas).repeat_interleave(int(valid.sum())),
+            ]).clamp(min=1e-12)  # fmt: skip
             jacobian = r_vec.new_empty(6, r_vec.numel())
             for k in range(6):
                 step = torch.zeros(6, dtype=torch.float64)
                 step[k] = config.lm_fd_step
-                r_k, _ = residuals(se3_exp(step) @ pose)
-                jacobian[k] = (r_k[:, mask].reshape(-1).double() - r_vec) / config.lm_fd_step
+                r_k, _, o_k, _ = residuals(se3_exp(step) @ pose)
+                jacobian[k] = (stacked(r_k, o_k, mask, valid) - r_vec) / config.lm_fd_step
             renders += 6
             weights = 1.0 / torch.maximum(r_vec.abs(), huber_deltas)
             hessian = (jacobian * weights) @ jacobian.T
@@ -263,11 +340,11 @@ def _track_lm(
                 damped = hessian + torch.diag(damping * torch.diagonal(hessian) + 1e-12)
                 delta = -torch.linalg.solve(damped, gradient).cpu()
                 candidate = se3_exp(delta) @ pose
-                r1, mask1 = residuals(candidate)
+                r1, mask1, o1, valid1 = residuals(candidate)
                 renders += 1
                 # Compared on the same pixels: a loss summed over a changing mask would reward shrinking it.
-                loss_same_pixels = float(r1.abs()[:, mask].sum())
-                current = float(r0.abs()[:, mask].sum())
+                loss_same_pixels = float(stacked(r1, o1, mask, valid).abs().sum())
+                current = float(r_vec.abs().sum())
                 if not math.isfinite(loss_same_pixels):
                     raise FloatingPointError("tracking loss is not finite")
                 if loss_same_pixels < current:
@@ -278,8 +355,8 @@ def _track_lm(
             if not accepted:
                 break
             improvement = (current - loss_same_pixels) / max(current, 1e-12)
-            pose, r0, mask = candidate, r1, mask1
-            loss = float(r0.abs()[:, mask].sum())
+            pose, r0, mask, o0, valid = candidate, r1, mask1, o1, valid1
+            loss = float(stacked(r0, o0, mask, valid).abs().sum())
             if improvement < config.lm_min_improvement:
                 break
     return pose, loss, initial_loss, iterations, renders, mask_pixels

@@ -96,9 +96,13 @@ def test_short_run_tracks_and_maps(frames: list[Frame]) -> None:
     assert set(results[-1].mapping.losses) >= {"depth", "color", "semantic", "total"}
 
 
-def test_checkpoint_continues_identically(frames: list[Frame]) -> None:
+@pytest.mark.parametrize("odometry_weight", [0.0, 1.0])
+def test_checkpoint_continues_identically(frames: list[Frame], odometry_weight: float) -> None:
     # 18 iterations: past the decoder's warm-up, so the inter-level term (random pixel subset) runs too.
-    changes = {"mapping": {"iterations": 18}, "semantics": {"loss": {"inter_max_pixels": 500}}}
+    changes = {
+        "mapping": {"iterations": 18}, "semantics": {"loss": {"inter_max_pixels": 500}},
+        "tracking": {"odometry_weight": odometry_weight},  # the checkpoint holds the previous frame
+    }  # fmt: skip
     system = make_system("binary", changes)
     for frame in frames[:4]:
         system.process(frame)

@@ -10,7 +10,15 @@ import torch
 from slam.config import TrackingConfig
 from slam.pose import invert_pose, pose_distance, se3_exp
 from slam.render import Camera
-from slam.tracking import FrozenMap, TrackingTarget, best_start, coarser, track
+from slam.tracking import (
+    FrozenMap,
+    OdometryReference,
+    TrackingTarget,
+    best_start,
+    coarser,
+    odometry_residuals,
+    track,
+)
 
 
 def textured_box_map(camera: Camera) -> FrozenMap:
@@ -170,3 +178,51 @@ def test_robust_weights_ignore_a_patch_of_wrong_depth() -> None:
     least_squares = error_cm(lm_huber_depth=0.5, lm_huber_color=1.0)
     assert robust < 0.5  # measured 0.26 cm, from 1.4 cm
     assert least_squares > 4 * robust  # measured 2.4 cm: further off than the start
+
+
+def test_odometry_residuals_vanish_at_the_true_motion() -> None:
+    camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+    frozen = textured_box_map(camera)
+    previous_w2c = torch.eye(4, dtype=torch.float64)
+    previous = rendered_target(frozen, camera, previous_w2c)
+    reference = OdometryReference.from_view(previous.color, previous.depth, previous_w2c, camera)
+    config = TrackingConfig(odometry_weight=1.0)
+    # The same frame at the same pose: every valid pixel lands on itself.
+    residual, valid = odometry_residuals(reference, previous_w2c, previous, camera, config)
+    assert int(valid.sum()) == int((previous.depth > 0).sum()) == reference.points.shape[0]
+    assert residual.abs().max() < 1e-5
+
+    true_w2c = se3_exp(torch.tensor([0.02, 0.01, -0.01, 0.0, 0.01, 0.0], dtype=torch.float64))
+    target = rendered_target(frozen, camera, true_w2c)
+    residual, valid = odometry_residuals(reference, true_w2c, target, camera, config)
+    assert valid.float().mean() > 0.8
+    at_truth = residual[3, valid].abs().median()
+    off = se3_exp(torch.tensor([0.0, 0.0, 0.02, 0.0, 0.0, 0.0], dtype=torch.float64)) @ true_w2c
+    residual_off, valid_off = odometry_residuals(reference, off, target, camera, config)
+    assert at_truth < 0.003  # metres; the rest is where the box's corners interpolate across an edge
+    assert residual_off[3, valid_off].abs().median() > 5 * at_truth
+
+
+@pytest.mark.parametrize("method", ["lm", "adam"])
+def test_odometry_term_pulls_tracking_to_the_true_motion_where_the_map_is_off(method: str) -> None:
+    """A map 1.5 cm off (a surface mapped from a drifted pose) holds the camera 1.5 cm off; the previous
+    frame, at its correct pose, pulls it back to the measured motion."""
+    camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+    scene = textured_box_map(camera)
+    previous_w2c = torch.eye(4, dtype=torch.float64)
+    previous = rendered_target(scene, camera, previous_w2c)
+    true_w2c = se3_exp(torch.tensor([0.015, -0.01, 0.01, 0.005, 0.01, 0.0], dtype=torch.float64))
+    target = rendered_target(scene, camera, true_w2c)
+    offset = torch.tensor([0.015, 0.0, 0.0])
+    shifted = FrozenMap(scene.means + offset, scene.radii, scene.opacities, scene.colors)
+    reference = OdometryReference.from_view(previous.color, previous.depth, previous_w2c, camera)
+
+    def error_cm(weight: float) -> float:
+        config = TrackingConfig(method=method, adam_iterations=200, lm_iterations=8, odometry_weight=weight)
+        result = track(shifted, target, camera, previous_w2c, config, "auto", reference)
+        return 100 * pose_distance(invert_pose(result.world_to_camera), invert_pose(true_w2c))[0]
+
+    map_only, with_odometry = error_cm(0.0), error_cm(4.0)
+    assert map_only > 1.0
+    # Measured: 1.50 -> 0.34 cm (LM, which weighs the map's pull against the frame's), 1.49 -> 0.07 cm (Adam).
+    assert with_odometry < 0.5 * map_only, (map_only, with_odometry)
