@@ -94,9 +94,14 @@ class TrackingConfig:
     this frame's measurements (dense RGB-D odometry as in Open3D's hybrid term). 0 (default) tracks
     against the map alone. It helps where the map is still thin or off (new surfaces seen from one view,
     Kinect edges): there, the map's loss minimum lies off the true motion."""
-    odometry_max_depth_difference: float = 0.07
-    """Warped points whose depth differs from this frame's by more than this (metres; Open3D's
+    odometry_max_depth_difference: float = 0.03
+    """Warped points whose depth differs from this frame's by more than this (metres; Open3D's default
     max_depth_diff) are occluded or newly seen and leave the odometry term."""
+    odometry_smoothing: float = 2.0
+    """Gaussian blur (sigma, pixels) of both frames' colour and depth for the odometry term, so that its
+    linearisation holds over more than a pixel (Open3D smooths its pyramid levels likewise). On 7-Scenes
+    redkitchen pairs at 320x240, odometry alone ended 0.32 / 0.25 / 0.29 cm off the GT motion at frames
+    240 / 200 / 221 unblurred and 0.10 / 0.09 / 0.26 cm with 2 pixels (Open3D: 0.10 / 0.16 / 0.07 cm)."""
     silhouette_threshold: float = 0.99
     """delta: only pixels whose rendered silhouette exceeds this (and with valid depth) enter the loss."""
     normalize_by_silhouette: bool = True
@@ -113,7 +118,7 @@ class TrackingConfig:
         )  # fmt: skip
         _check_non_negative(
             self, "lm_damping", "lm_min_improvement", "lm_huber_color", "lm_huber_depth", "depth_weight",
-            "color_weight", "coarse_levels", "odometry_weight",
+            "color_weight", "coarse_levels", "odometry_weight", "odometry_smoothing",
         )  # fmt: skip
         _check_unit_interval(self, "silhouette_threshold")
 

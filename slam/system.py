@@ -227,7 +227,9 @@ class SlamSystem:
         if is_keyframe:
             self.keyframes.append(view)
         if self.config.tracking.odometry_weight > 0.0 and not self.mono:
-            self.odometry_reference = OdometryReference.from_view(view.color, view.depth, w2c, self.camera)
+            self.odometry_reference = OdometryReference.from_view(
+                view.color, view.depth, w2c, self.camera, self.config.tracking.odometry_smoothing
+            )
         self.history.frame_indices.append(int(frame.index))
         self.history.timestamps.append(float(frame.timestamp))
         self.history.world_to_camera.append(w2c.cpu())

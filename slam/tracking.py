@@ -100,7 +100,10 @@ class OdometryReference:
         depth: Tensor,  # [1, H, W], 0 = invalid
         world_to_camera: Tensor,  # [4, 4]
         camera: Camera,
+        smoothing: float = 0.0,  # Gaussian sigma in pixels, as `smoothed`
     ) -> OdometryReference:
+        smooth = smoothed(TrackingTarget(color, depth), smoothing)
+        color, depth = smooth.color, smooth.depth
         rows, cols = torch.nonzero(depth[0] > 0, as_tuple=True)
         z = depth[0, rows, cols].double()
         x = (cols.double() - camera.cx) / camera.fx * z
@@ -108,6 +111,46 @@ class OdometryReference:
         camera_to_world = invert_pose(world_to_camera.double().cpu()).to(z.device)
         world = torch.stack([x, y, z], dim=1) @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
         return cls(points=world.to(depth.dtype), colors=color[:, rows, cols].T.contiguous())
+
+
+@dataclass(frozen=True)
+class OdometryTerm:
+    """The frame-to-frame term of one frame's tracking: the previous frame and this frame, both smoothed by
+    `TrackingConfig.odometry_smoothing`."""
+
+    reference: OdometryReference
+    target: TrackingTarget
+
+
+def smoothed(target: TrackingTarget, sigma: float) -> TrackingTarget:
+    """Colour and depth blurred by a Gaussian of `sigma` pixels (0: unchanged). Depth is averaged over its
+    valid pixels only (normalised convolution), and a pixel stays valid where it was valid and at least half
+    of its kernel's weight is. Dense odometry linearises the images: unblurred Kinect frames are only linear
+    over a fraction of a pixel, and the step then crawls (on 7-Scenes pairs, 30 iterations ended 0.3-0.4 cm
+    from a zero-residual solution; blurred by 2 pixels they reached it)."""
+    if sigma == 0.0:
+        return target
+    radius = max(int(math.ceil(2.0 * sigma)), 1)
+    offsets = torch.arange(-radius, radius + 1, dtype=target.color.dtype, device=target.color.device)
+    kernel = torch.exp(-0.5 * (offsets / sigma) ** 2)
+    kernel = kernel / kernel.sum()
+
+    def blur(images: Tensor) -> Tensor:  # [C, H, W] -> [C, H, W], edges replicated
+        channels = images.shape[0]
+        rows = F.conv2d(
+            F.pad(images[None], (radius, radius, 0, 0), mode="replicate"),
+            kernel.view(1, 1, 1, -1).expand(channels, 1, 1, -1), groups=channels,
+        )  # fmt: skip
+        return F.conv2d(
+            F.pad(rows, (0, 0, radius, radius), mode="replicate"),
+            kernel.view(1, 1, -1, 1).expand(channels, 1, -1, 1), groups=channels,
+        )[0]  # fmt: skip
+
+    valid = (target.depth > 0).to(target.depth.dtype)
+    sums = blur(torch.cat([target.depth * valid, valid]))
+    keep = (valid > 0) & (sums[1:2] >= 0.5)
+    depth = torch.where(keep, sums[0:1] / sums[1:2].clamp(min=1e-12), torch.zeros_like(target.depth))
+    return TrackingTarget(color=blur(target.color), depth=depth)
 
 
 def odometry_residuals(
@@ -118,7 +161,9 @@ def odometry_residuals(
     et al. 2011, the photometric + geometric "hybrid" term of Open3D): w_odometry w_color (C(u) - C_prev)
     per channel and w_odometry w_depth (D(u) - z), with C and D sampled bilinearly at the projection u and
     z the point's depth in this camera. Valid: in front of the camera, inside the image (the half-pixel
-    border samples the edge pixels), all four depth neighbours valid and |D(u) - z| below `odometry_max_depth_difference` (occlusions, new surfaces)."""
+    border samples the edge pixels), all four depth neighbours valid and |D(u) - z| below
+    `odometry_max_depth_difference` (occlusions, new surfaces). `target` is this frame smoothed as the
+    reference was."""
     w2c = world_to_camera.to(reference.points)
     points = reference.points @ w2c[:3, :3].T + w2c[:3, 3]
     z = points[:, 2]
@@ -176,8 +221,9 @@ def track(
     """Optimise the pose of one frame; the method is `config.method`, coarse to fine when
     `config.coarse_levels` > 0. With `odometry` (and `config.odometry_weight` > 0) the loss adds the
     frame-to-frame term of `odometry_residuals` at full resolution."""
-    if config.odometry_weight == 0.0:
-        odometry = None
+    term = None
+    if odometry is not None and config.odometry_weight > 0.0:
+        term = OdometryTerm(odometry, smoothed(target, config.odometry_smoothing))
     started = time.perf_counter()
     initial = initial_world_to_camera.double()
     optimise = _track_lm if config.method == "lm" else _track_adam
@@ -194,7 +240,7 @@ def track(
         coarse_initial_loss = float(tracking_loss(image, alpha, target, config))
         renders += 1
     pose, loss, initial_loss, level_iterations, level_renders, mask_pixels = optimise(
-        frozen, target, camera, pose, config, backend, odometry
+        frozen, target, camera, pose, config, backend, term
     )
     iterations, renders = iterations + level_iterations, renders + level_renders
     if not torch.isfinite(pose).all():
@@ -252,7 +298,7 @@ def coarser(
 
 def _track_adam(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
-    backend: str, odometry: OdometryReference | None,
+    backend: str, odometry: OdometryTerm | None,
 ) -> tuple[Tensor, float, float, int, int, int]:  # fmt: skip
     rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
@@ -267,7 +313,9 @@ def _track_adam(
         mask = loss_mask(alpha, target, config)
         loss = weighted_residuals(image, alpha, target, config).abs()[:, mask].sum()
         if odometry is not None:
-            odometry_residual, valid = odometry_residuals(odometry, pose, target, camera, config)
+            odometry_residual, valid = odometry_residuals(
+                odometry.reference, pose, odometry.target, camera, config
+            )
             loss = loss + odometry_residual.abs()[:, valid].sum()
         value = float(loss.detach())
         if not torch.isfinite(loss):
@@ -288,7 +336,7 @@ def _track_adam(
 
 def _track_lm(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
-    backend: str, odometry: OdometryReference | None,
+    backend: str, odometry: OdometryTerm | None,
 ) -> tuple[Tensor, float, float, int, int, int]:  # fmt: skip
     def residuals(pose: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """([4, H, W] map residuals, [H, W] mask, [4, P] odometry residuals, [P] valid); P = 0 without
@@ -297,7 +345,9 @@ def _track_lm(
         if odometry is None:
             odometry_residual, valid = image.new_zeros(4, 0), torch.zeros(0, dtype=torch.bool)
         else:
-            odometry_residual, valid = odometry_residuals(odometry, pose, target, camera, config)
+            odometry_residual, valid = odometry_residuals(
+                odometry.reference, pose, odometry.target, camera, config
+            )
         return weighted_residuals(image, alpha, target, config), loss_mask(alpha, target, config), \
             odometry_residual, valid  # fmt: skip
 

@@ -17,6 +17,7 @@ from slam.tracking import (
     best_start,
     coarser,
     odometry_residuals,
+    smoothed,
     track,
 )
 
@@ -186,14 +187,14 @@ def test_odometry_residuals_vanish_at_the_true_motion() -> None:
     previous_w2c = torch.eye(4, dtype=torch.float64)
     previous = rendered_target(frozen, camera, previous_w2c)
     reference = OdometryReference.from_view(previous.color, previous.depth, previous_w2c, camera)
-    config = TrackingConfig(odometry_weight=1.0)
+    config = TrackingConfig(odometry_weight=1.0, odometry_smoothing=0.0)
     # The same frame at the same pose: every valid pixel lands on itself.
     residual, valid = odometry_residuals(reference, previous_w2c, previous, camera, config)
     assert int(valid.sum()) == int((previous.depth > 0).sum()) == reference.points.shape[0]
     assert residual.abs().max() < 1e-5
 
     true_w2c = se3_exp(torch.tensor([0.02, 0.01, -0.01, 0.0, 0.01, 0.0], dtype=torch.float64))
-    target = rendered_target(frozen, camera, true_w2c)
+    target = rendered_target(frozen, camera, true_w2c)  # unsmoothed: 64x48 has no pixels to spare
     residual, valid = odometry_residuals(reference, true_w2c, target, camera, config)
     assert valid.float().mean() > 0.8
     at_truth = residual[3, valid].abs().median()
@@ -218,7 +219,10 @@ def test_odometry_term_pulls_tracking_to_the_true_motion_where_the_map_is_off(me
     reference = OdometryReference.from_view(previous.color, previous.depth, previous_w2c, camera)
 
     def error_cm(weight: float) -> float:
-        config = TrackingConfig(method=method, adam_iterations=200, lm_iterations=8, odometry_weight=weight)
+        config = TrackingConfig(
+            method=method, adam_iterations=200, lm_iterations=8,
+            odometry_weight=weight, odometry_smoothing=0.0,
+        )  # fmt: skip
         result = track(shifted, target, camera, previous_w2c, config, "auto", reference)
         return 100 * pose_distance(invert_pose(result.world_to_camera), invert_pose(true_w2c))[0]
 
@@ -226,3 +230,20 @@ def test_odometry_term_pulls_tracking_to_the_true_motion_where_the_map_is_off(me
     assert map_only > 1.0
     # Measured: 1.50 -> 0.34 cm (LM, which weighs the map's pull against the frame's), 1.49 -> 0.07 cm (Adam).
     assert with_odometry < 0.5 * map_only, (map_only, with_odometry)
+
+
+def test_smoothing_averages_valid_depth_only() -> None:
+    color = torch.rand(3, 24, 32)
+    depth = torch.full((1, 24, 32), 2.0)
+    depth[0, :, 16:] = 3.0  # a depth edge
+    depth[0, 5:8, 5:8] = 0.0  # a hole
+    out = smoothed(TrackingTarget(color, depth), 1.5)
+    assert torch.equal(smoothed(TrackingTarget(color, depth), 0.0).depth, depth)
+    assert torch.equal(out.depth[0, 5:8, 5:8], torch.zeros(3, 3))  # holes stay holes
+    # Next to the hole the average is over valid pixels only: no pull towards 0.
+    assert torch.allclose(out.depth[0, 4:9, 2:10][out.depth[0, 4:9, 2:10] > 0], torch.tensor(2.0))
+    assert 2.0 < float(out.depth[0, 12, 15]) < 3.0 and 2.0 < float(out.depth[0, 12, 16]) < 3.0  # the edge
+    assert torch.allclose(out.depth[0, :, 22:], torch.tensor(3.0))
+    assert out.color.shape == color.shape and out.color.std() < color.std()
+    flat = torch.full((3, 24, 32), 0.25)
+    assert torch.allclose(smoothed(TrackingTarget(flat, depth), 2.0).color, flat)  # edges replicated
