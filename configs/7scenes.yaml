@@ -10,6 +10,11 @@
 # 320x240 with registered colour, ATE after 100 / 150 / 200 frames was 1.52 / 2.32 / 3.55 cm with 8 and
 # 1.06 / 1.81 / 3.05 cm with 16; converging further lets the older map pull the camera back where it was
 # first mapped.
+# The finite-difference step of LM's Jacobian is 1e-4 (default 1e-3): on redkitchen pairs a 1e-3 step turned
+# a 0.3 degree rotation error into a translation (rotation and translation are nearly interchangeable for
+# the image; the larger step blurs the small difference), 1e-4 solved it. Over frames 0-399 ATE went from
+# 3.69 to 3.43 cm (lower at every length checked) and 11.95 to 10.94 s/frame (9.2 instead of 11.0 LM
+# iterations per frame).
 mapping:
   depth_weight: 1.0
 densify:
@@ -18,6 +23,7 @@ densify:
 tracking:
   zero_velocity_fallback: true
   lm_iterations: 16
+  lm_fd_step: 0.0001
 semantics:
   codec: none
 run:
