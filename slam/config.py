@@ -101,9 +101,10 @@ class TrackingConfig:
     max_depth_diff) are occluded or newly seen and leave the odometry term."""
     odometry_smoothing: float = 2.0
     """Gaussian blur (sigma, pixels) of both frames' colour and depth for the odometry term, so that its
-    linearisation holds over more than a pixel (Open3D smooths its pyramid levels likewise). On 7-Scenes
-    redkitchen pairs at 320x240, odometry alone ended 0.32 / 0.25 / 0.29 cm off the GT motion at frames
-    240 / 200 / 221 unblurred and 0.10 / 0.09 / 0.26 cm with 2 pixels (Open3D: 0.10 / 0.16 / 0.07 cm)."""
+    linearisation holds over more than a pixel (Open3D smooths its pyramid levels likewise). On 8 7-Scenes
+    redkitchen pairs (frames 150-240, 320x240, odometry alone from the GT constant-velocity start, 1e-4
+    finite-difference step) the error against the GT motion was 0.31 cm on average unblurred and 0.25 cm
+    with 2 pixels (Open3D on the same pairs: 0.18 cm)."""
     silhouette_threshold: float = 0.99
     """delta: only pixels whose rendered silhouette exceeds this (and with valid depth) enter the loss."""
     normalize_by_silhouette: bool = True

@@ -125,9 +125,8 @@ class OdometryTerm:
 def smoothed(target: TrackingTarget, sigma: float) -> TrackingTarget:
     """Colour and depth blurred by a Gaussian of `sigma` pixels (0: unchanged). Depth is averaged over its
     valid pixels only (normalised convolution), and a pixel stays valid where it was valid and at least half
-    of its kernel's weight is. Dense odometry linearises the images: unblurred Kinect frames are only linear
-    over a fraction of a pixel, and the step then crawls (on 7-Scenes pairs, 30 iterations ended 0.3-0.4 cm
-    from a zero-residual solution; blurred by 2 pixels they reached it)."""
+    of its kernel's weight is. Dense odometry linearises the images, and unblurred Kinect frames are linear
+    over a fraction of a pixel only (see `TrackingConfig.odometry_smoothing` for what 2 pixels measured)."""
     if sigma == 0.0:
         return target
     radius = max(int(math.ceil(2.0 * sigma)), 1)
