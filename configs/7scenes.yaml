@@ -15,6 +15,9 @@
 # the image; the larger step blurs the small difference), 1e-4 solved it. Over frames 0-399 ATE went from
 # 3.69 to 3.43 cm (lower at every length checked) and 11.95 to 10.94 s/frame (9.2 instead of 11.0 LM
 # iterations per frame).
+# Tracking adds the frame-to-frame odometry term (tracking.odometry_weight 1, frames blurred by 2 pixels, 3 cm
+# depth gate) next to the map: 3.43 -> 3.39 cm over frames 0-399 (2.79 vs 2.87 cm after 200 frames), at
+# 13.80 instead of 10.94 s/frame.
 mapping:
   depth_weight: 1.0
 densify:
@@ -24,6 +27,7 @@ tracking:
   zero_velocity_fallback: true
   lm_iterations: 16
   lm_fd_step: 0.0001
+  odometry_weight: 1.0
 semantics:
   codec: none
 run:
