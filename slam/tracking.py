@@ -45,7 +45,7 @@ LM_MAX_REJECTIONS = 4
 @dataclass(frozen=True)
 class TrackingResult:
     world_to_camera: Tensor  # [4, 4] float64, the best pose found
-    loss: float  # tracking loss at that pose
+    loss: float  # tracking loss at that pose (with the odometry term when it is on)
     initial_loss: float  # loss at the initial (constant-velocity) pose
     iterations: int  # optimiser iterations (Adam steps or LM Jacobians)
     renders: int  # render passes (Adam: forward + backward each)
@@ -342,7 +342,8 @@ def _track_lm(
         odometry."""
         image, alpha = frozen.render(pose, camera, backend)
         if odometry is None:
-            odometry_residual, valid = image.new_zeros(4, 0), torch.zeros(0, dtype=torch.bool)
+            odometry_residual = image.new_zeros(4, 0)
+            valid = torch.zeros(0, dtype=torch.bool, device=image.device)
         else:
             odometry_residual, valid = odometry_residuals(
                 odometry.reference, pose, odometry.target, camera, config
