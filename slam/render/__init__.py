@@ -4,7 +4,7 @@
 backend ("auto", "torch", "cpu", "gsplat"; see `slam.render.backends`).
 """
 
-from slam.render.api import RenderOutput, rasterize, render
+from slam.render.api import RenderOutput, rasterize, rasterize_jacobian, render
 from slam.render.backends import (
     BACKENDS,
     BackendUnavailableError,
@@ -22,6 +22,7 @@ __all__ = [
     "available_backends",
     "get_rasterizer",
     "rasterize",
+    "rasterize_jacobian",
     "render",
     "resolve_backend",
 ]

@@ -1,5 +1,6 @@
-"""Public rendering entry points: `render` (world-frame Gaussians, one pass for every map) and
-`rasterize` (camera-frame values, e.g. colour and depth only during tracking)."""
+"""Public rendering entry points: `render` (world-frame Gaussians, one pass for every map),
+`rasterize` (camera-frame values, e.g. colour and depth only during tracking) and `rasterize_jacobian`
+(the same plus forward-mode derivatives along directions of the means: a pose Jacobian in one pass)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from slam.render.backends import get_rasterizer
+from slam.render.backends import get_rasterizer, resolve_backend
 from slam.render.camera import Camera
+
+TANGENT_STRIDES = (1, 2, 4, 8, 16)  # divisors of the compiled kernel's 16-pixel tiles
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,52 @@ def rasterize(
     _check_range("opacities", opacities, low=0.0, high=1.0)
     rasterizer = get_rasterizer(backend, means_cam.device)
     return rasterizer(means_cam, radii, opacities, values, *camera.raster_args())
+
+
+def rasterize_jacobian(
+    means_cam: Tensor,  # [N, 3] camera frame
+    radii: Tensor,  # [N] metric radius (> 0)
+    opacities: Tensor,  # [N] in [0, 1]
+    values: Tensor,  # [N, K]
+    means_jacobian: Tensor,  # [N, 3, T] d means_cam / d parameters
+    values_jacobian: Tensor | None,  # [N, K, T] d values / d parameters (None: constant values)
+    camera: Camera,
+    *,
+    stride: int = 1,
+    backend: str = "auto",
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # image [K,H,W], alpha [H,W], [H',W',K,T], [H',W',T]
+    """`rasterize` and its Jacobians w.r.t. T parameters that move the means (and values) in one
+    forward-mode pass (no autograd graph), pixel-major: [i, j, k, t] is d image[k, i s, j s] / d param t on
+    every s = `stride`-th row and column (1, 2, 4, 8 or 16; H' = ceil(H / s)). Radii and opacities are
+    held fixed. The compiled kernel serves "cpu"; "torch" and "gsplat" (CUDA) use the forward-mode twin in
+    `slam.render.torch_backend`."""
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a slam.render.Camera, got {type(camera).__name__}")
+    n = _check_tensor("means_cam", means_cam, means_cam, (None, 3))
+    _check_tensor("radii", radii, means_cam, (n,))
+    _check_tensor("opacities", opacities, means_cam, (n,))
+    _check_tensor("values", values, means_cam, (n, None))
+    k = int(values.shape[1])
+    _check_tensor("means_jacobian", means_jacobian, means_cam, (n, 3, None))
+    tangents = int(means_jacobian.shape[2])
+    if values_jacobian is not None:
+        _check_tensor("values_jacobian", values_jacobian, means_cam, (n, k, tangents))
+    _check_range("radii", radii, low=0.0, low_inclusive=False)
+    _check_range("opacities", opacities, low=0.0, high=1.0)
+    if stride not in TANGENT_STRIDES:
+        raise ValueError(f"stride must be one of {', '.join(map(str, TANGENT_STRIDES))}, got {stride!r}")
+    values_jacobian = None if values_jacobian is None else values_jacobian.detach()
+    args = (
+        means_cam.detach(), radii.detach(), opacities.detach(), values.detach(), means_jacobian.detach(),
+        values_jacobian, *camera.raster_args(), stride,
+    )  # fmt: skip
+    if resolve_backend(backend, means_cam.device) == "cpu":
+        from slam.render.cpu_backend import rasterize_cpu_jacobian
+
+        return rasterize_cpu_jacobian(*args)
+    from slam.render.torch_backend import rasterize_torch_jacobian
+
+    return rasterize_torch_jacobian(*args)
 
 
 def _check_tensor(

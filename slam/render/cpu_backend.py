@@ -88,3 +88,31 @@ def rasterize_cpu(
     return _RasterizeCpu.apply(
         means_cam.contiguous(), radii.contiguous(), opacities.contiguous(), values.contiguous(), camera
     )
+
+
+@torch.no_grad()
+def rasterize_cpu_jacobian(
+    means_cam: Tensor,  # [N, 3] camera frame
+    radii: Tensor,  # [N]
+    opacities: Tensor,  # [N]
+    values: Tensor,  # [N, K]
+    means_jacobian: Tensor,  # [N, 3, T] d means_cam / d parameters
+    values_jacobian: Tensor | None,  # [N, K, T] d values / d parameters (None: constant values)
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: int,
+    height: int,
+    near: float = 0.01,
+    stride: int = 1,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # image [K,H,W], alpha [H,W], [H',W',K,T], [H',W',T]
+    """The render and its Jacobians w.r.t. T parameters in one pass of the compiled kernel (see
+    `slam.render.api.rasterize_jacobian`)."""
+    _check_inputs(means_cam, radii, opacities, values)
+    values_jacobian = values.new_zeros(0) if values_jacobian is None else values_jacobian.contiguous()
+    return tuple(load_extension().forward_tangents(
+        means_cam.contiguous(), radii.contiguous(), opacities.contiguous(), values.contiguous(),
+        means_jacobian.contiguous(), values_jacobian,
+        float(fx), float(fy), float(cx), float(cy), int(width), int(height), float(near), int(stride),
+    ))  # fmt: skip

@@ -314,3 +314,80 @@ class _TileRasterize(torch.autograd.Function):
                 if g is not None:
                     grads[i].index_add_(0, idx[valid], g[valid])
         return (*grads, None)
+
+
+@torch.no_grad()
+def rasterize_torch_jacobian(
+    means_cam: Tensor,  # [N, 3] camera frame
+    radii: Tensor,  # [N]
+    opacities: Tensor,  # [N]
+    values: Tensor,  # [N, K]
+    means_jacobian: Tensor,  # [N, 3, T] d means_cam / d parameters
+    values_jacobian: Tensor | None,  # [N, K, T] d values / d parameters (None: constant values)
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: int,
+    height: int,
+    near: float = 0.01,
+    stride: int = 1,
+    *,
+    memory_budget: int = DEFAULT_MEMORY_BUDGET,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # image [K,H,W], alpha [H,W], [H',W',K,T], [H',W',T]
+    """The twin of the compiled kernel's tangent pass: forward-mode AD (`torch.func.jvp`, vectorised over
+    the T directions) through the same chunked compositing as `rasterize_torch`, on CPU or CUDA; the
+    tangents of every `stride`-th pixel and row are returned."""
+    channels = int(values.shape[1])
+    tangents = int(means_jacobian.shape[2])
+    if values_jacobian is None:
+        values_jacobian = values.new_zeros(*values.shape, tangents)
+    # The working set grows by the T tangent copies: plan chunks for 1 + T times the memory.
+    plan = _plan(
+        means_cam, radii, opacities, channels, float(fx), float(fy), float(cx), float(cy), int(width),
+        int(height), float(near), None, max(memory_budget // (1 + tangents), 1),
+    )  # fmt: skip
+    n_pixels = plan.height * plan.width
+    image = values.new_zeros(n_pixels, channels)
+    accumulated = values.new_zeros(n_pixels)
+    image_t = values.new_zeros(tangents, n_pixels, channels)
+    accumulated_t = values.new_zeros(tangents, n_pixels)
+    for chunk in plan.chunks:
+        idx = chunk.gaussians
+        (out, acc), (out_t, acc_t) = _chunk_jacobian(
+            means_cam[idx], radii[idx], opacities[idx], values[idx], means_jacobian[idx],
+            values_jacobian[idx], chunk, plan,
+        )  # fmt: skip
+        flat, inside = _chunk_pixels(chunk, plan)
+        image[flat[inside]] = out.flatten(0, 1)[inside]
+        accumulated[flat[inside]] = acc.flatten()[inside]
+        image_t[:, flat[inside]] = out_t.flatten(1, 2)[:, inside]
+        accumulated_t[:, flat[inside]] = acc_t.flatten(1, 2)[:, inside]
+    shape = (plan.height, plan.width)
+    return (
+        image.t().reshape(channels, *shape),
+        accumulated.view(shape),
+        image_t.permute(1, 2, 0).reshape(*shape, channels, tangents)[::stride, ::stride].contiguous(),
+        accumulated_t.t().reshape(*shape, tangents)[::stride, ::stride].contiguous(),
+    )
+
+
+def _chunk_jacobian(
+    means: Tensor,  # [U, L, 3]
+    radii: Tensor,  # [U, L]
+    opacities: Tensor,  # [U, L]
+    values: Tensor,  # [U, L, K]
+    means_jacobian: Tensor,  # [U, L, 3, T]
+    values_jacobian: Tensor,  # [U, L, K, T]
+    chunk: _Chunk,
+    plan: _Plan,
+) -> tuple[tuple[Tensor, Tensor], tuple[Tensor, Tensor]]:  # (([U,P,K], [U,P]), ([T,U,P,K], [T,U,P]))
+    """`_composite_chunk` and its derivatives along each of the T columns of the Jacobians."""
+
+    def composite(m: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        return _composite_chunk(m, radii, opacities, v, chunk, plan)
+
+    def along(m_t: Tensor, v_t: Tensor) -> tuple[tuple[Tensor, Tensor], tuple[Tensor, Tensor]]:
+        return torch.func.jvp(composite, (means, values), (m_t, v_t))
+
+    return torch.func.vmap(along, in_dims=-1, out_dims=(None, 0))(means_jacobian, values_jacobian)

@@ -24,11 +24,14 @@
 #include <cstring>
 #include <limits>
 #include <numeric>
+#include <type_traits>
 #include <vector>
 
 namespace {
 
 constexpr int kTile = 16;
+// Most tangent directions one tangent pass carries (a pose twist has 6).
+constexpr int64_t kMaxTangents = 16;
 constexpr double kOpacityClamp = 0.99;
 constexpr double kAlphaMin = 1.0 / 255.0;
 constexpr double kTransmittanceMin = 1e-4;
@@ -415,6 +418,162 @@ void forward_tiles(const scalar_t* values, int64_t k_channels, const int32_t* or
   });
 }
 
+// Per projected Gaussian in depth order: its screen-space motion (du, dv, dz for each of the T tangents,
+// [M, 3, T]), 1 / z, and the tangents of the value channels that have any ([M, |channels|, T]). Built once
+// per pass so that the tiles read them by depth rank, sequentially, instead of gathering them per tile.
+template <typename scalar_t>
+struct TangentMotion {
+  std::vector<scalar_t> motion, inv_z, values;
+};
+
+template <typename scalar_t>
+TangentMotion<scalar_t> tangent_motion(const scalar_t* means, const scalar_t* means_t, const scalar_t* values_t,
+                                       int64_t k_channels, const std::vector<int64_t>& tangent_channels,
+                                       int64_t n_tangents, const std::vector<int32_t>& order, const Camera& cam) {
+  const int64_t m = static_cast<int64_t>(order.size()), T = n_tangents;
+  const int64_t KT = static_cast<int64_t>(tangent_channels.size());
+  TangentMotion<scalar_t> out{std::vector<scalar_t>(m * 3 * T), std::vector<scalar_t>(m),
+                              std::vector<scalar_t>(m * KT * T)};
+  const scalar_t fx = static_cast<scalar_t>(cam.fx), fy = static_cast<scalar_t>(cam.fy);
+  at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t i = order[r];
+      const scalar_t x = means[3 * i], y = means[3 * i + 1], inv_z = scalar_t(1) / means[3 * i + 2];
+      const scalar_t* d_mean = means_t + i * 3 * T;  // [3, T]
+      scalar_t* dst = out.motion.data() + r * 3 * T;
+      for (int64_t d = 0; d < T; ++d) {
+        const scalar_t dz = d_mean[2 * T + d];
+        dst[d] = fx * inv_z * (d_mean[d] - x * inv_z * dz);
+        dst[T + d] = fy * inv_z * (d_mean[T + d] - y * inv_z * dz);
+        dst[2 * T + d] = dz;
+      }
+      out.inv_z[r] = inv_z;
+      for (int64_t c = 0; c < KT; ++c)
+        for (int64_t d = 0; d < T; ++d)
+          out.values[(r * KT + c) * T + d] = values_t[(i * k_channels + tangent_channels[c]) * T + d];
+    }
+  });
+  return out;
+}
+
+// Forward-mode derivatives (tangents) of the composited values and the silhouette along T directions of
+// the camera-frame means (radii and opacities held fixed), plus tangents of chosen value channels: the
+// Jacobian of a render w.r.t. a pose in one pass (tracking). Per tile Gaussian, u, v and the footprint move
+// with the mean; sigma_x = fx r / z gives d sigma_x / sigma_x = -dz / z, so per pixel
+// d alpha = alpha (dx / sx^2 du + dy / sy^2 dv - q / z dz) (zero where the opacity clamp is active), and
+// compositing carries dT, dw = d alpha T + alpha dT, d out = dw v + w dv, dT' = dT (1 - alpha) - T d alpha.
+// The discrete events (culling, the alpha threshold, early termination) are held fixed, as autograd does.
+// kFixedT > 0 compiles the tangent loops for that many directions (unrolled and vectorised); 0 takes
+// n_tangents at run time.
+template <typename scalar_t, int kFixedT>
+void tangent_tiles(const scalar_t* values, int64_t k_channels, const TangentMotion<scalar_t>& motion_of,
+                   const std::vector<int64_t>& tangent_channels, int64_t n_tangents, const int32_t* order,
+                   const scalar_t* proj, const std::vector<int32_t>& offsets, const std::vector<int32_t>& ids,
+                   const Camera& cam, int64_t stride, scalar_t* image, scalar_t* alpha_out, scalar_t* image_t,
+                   scalar_t* alpha_t) {
+  const int64_t n_tiles = cam.tiles_x() * cam.tiles_y();
+  const int64_t slots = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n_tiles));
+  const int64_t hw = cam.width * cam.height, sampled_width = (cam.width + stride - 1) / stride;
+  const int64_t T = kFixedT > 0 ? kFixedT : n_tangents;
+  const int64_t K = k_channels, KT = static_cast<int64_t>(tangent_channels.size());
+  const scalar_t clamp = static_cast<scalar_t>(kOpacityClamp);
+  const scalar_t alpha_min = static_cast<scalar_t>(kAlphaMin);
+  const scalar_t t_min = static_cast<scalar_t>(kTransmittanceMin);
+  std::vector<int64_t> all_channels(K);
+  std::iota(all_channels.begin(), all_channels.end(), 0);
+  const int64_t* channel_list = tangent_channels.data();
+
+  for_each_slot(slots, [&](int64_t slot) {
+    Scratch<scalar_t> s;
+    std::vector<scalar_t> tile_values;   // [n, K]
+    std::vector<scalar_t> acc(kTile * K), acc_t(kTile * K * T), t_t(kTile * T);
+    scalar_t t[kTile], silhouette[kTile];
+    bool done[kTile];
+    for (int64_t tile = slot; tile < n_tiles; tile += slots) {
+      const TileRect r = tile_rect(tile, cam);
+      const int64_t count = offsets[tile + 1] - offsets[tile];
+      gather_splats(proj, ids.data() + offsets[tile], count, s.splats);
+      build_rows(s.splats, r, s.rows);
+      gather_values(values, K, order, s.splats, all_channels, tile_values);
+      const int64_t width = r.x1 - r.x0;
+      for (int64_t py = r.y0; py < r.y1; ++py) {
+        const bool row_sampled = (py % stride) == 0;
+        std::fill(acc.begin(), acc.end(), scalar_t(0));
+        std::fill(acc_t.begin(), acc_t.end(), scalar_t(0));
+        std::fill(t_t.begin(), t_t.end(), scalar_t(0));
+        std::fill(t, t + kTile, scalar_t(1));
+        std::fill(silhouette, silhouette + kTile, scalar_t(0));
+        std::fill(done, done + kTile, false);
+        int64_t running = width;
+        const int32_t e_end = s.rows.start[py - r.y0 + 1];
+        for (int32_t e = s.rows.start[py - r.y0]; e < e_end && running > 0; ++e) {
+          const RowEntry<scalar_t>& re = s.rows.entries[e];
+          const Splat<scalar_t>& g = s.splats[re.n];
+          const scalar_t* row = tile_values.data() + re.n * K;
+          const scalar_t* motion = motion_of.motion.data() + g.rank * 3 * T;
+          const scalar_t* vt = motion_of.values.data() + g.rank * KT * T;
+          const scalar_t dy_term = (static_cast<scalar_t>(py) - g.v) * g.inv_sy * g.inv_sy;
+          for (int32_t px = re.x_lo; px <= re.x_hi; ++px) {
+            const int64_t j = px - r.x0;
+            if (done[j]) continue;
+            const scalar_t dx = static_cast<scalar_t>(px) - g.u;
+            const scalar_t a = dx * g.inv_sx;
+            const scalar_t q = a * a + re.qy;
+            if (q > g.q_max) continue;
+            const scalar_t o_gauss = g.opacity * std::exp(scalar_t(-0.5) * q);
+            const scalar_t alpha = std::min(clamp, o_gauss);
+            if (alpha < alpha_min) continue;
+            const scalar_t t_next = t[j] * (scalar_t(1) - alpha);
+            if (t_next < t_min) {
+              done[j] = true;
+              --running;
+              continue;
+            }
+            const scalar_t w = alpha * t[j];
+            scalar_t* __restrict out = acc.data() + j * K;
+            for (int64_t k = 0; k < K; ++k) out[k] += w * row[k];
+            if (row_sampled && (px % stride) == 0) {
+              // d alpha per direction (zero under the opacity clamp), dw = d alpha T + alpha dT.
+              const bool free = o_gauss <= clamp;
+              const scalar_t cu = free ? alpha * dx * g.inv_sx * g.inv_sx : scalar_t(0);
+              const scalar_t cv = free ? alpha * dy_term : scalar_t(0);
+              const scalar_t cz = free ? -alpha * q * motion_of.inv_z[g.rank] : scalar_t(0);
+              const scalar_t one_minus = scalar_t(1) - alpha, tj_now = t[j];
+              scalar_t* __restrict tj = t_t.data() + (j / stride) * T;
+              scalar_t* __restrict out_t = acc_t.data() + (j / stride) * K * T;
+              for (int64_t d = 0; d < T; ++d) {
+                const scalar_t da = cu * motion[d] + cv * motion[T + d] + cz * motion[2 * T + d];
+                const scalar_t dt = tj[d];
+                const scalar_t dw = da * tj_now + alpha * dt;
+                tj[d] = dt * one_minus - tj_now * da;
+                for (int64_t k = 0; k < K; ++k) out_t[k * T + d] += dw * row[k];
+              }
+              for (int64_t c = 0; c < KT; ++c) {
+                scalar_t* __restrict dst = out_t + channel_list[c] * T;
+                const scalar_t* __restrict src = vt + c * T;
+                for (int64_t d = 0; d < T; ++d) dst[d] += w * src[d];
+              }
+            }
+            silhouette[j] += w;
+            t[j] = t_next;
+          }
+        }
+        const int64_t row_pix = py * cam.width + r.x0;
+        for (int64_t j = 0; j < width; ++j) {
+          alpha_out[row_pix + j] = silhouette[j];
+          for (int64_t k = 0; k < K; ++k) image[k * hw + row_pix + j] = acc[j * K + k];
+        }
+        if (row_sampled) {  // the silhouette is 1 - T_final, so its tangent is -dT_final
+          const int64_t sampled = (width + stride - 1) / stride;
+          const int64_t first = (py / stride) * sampled_width + r.x0 / stride;
+          std::copy(acc_t.begin(), acc_t.begin() + sampled * K * T, image_t + first * K * T);
+          for (int64_t i = 0; i < sampled * T; ++i) alpha_t[first * T + i] = -t_t[i];
+        }
+      }
+    }
+  });
+}
+
 // sum a[c] b[c] with eight independent partial sums: without -ffast-math the compiler must keep a single
 // sum's order, which makes the plain loop a chain of dependent scalar additions.
 template <typename scalar_t>
@@ -668,6 +827,75 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& radii
   return {image, alpha, final_t, n_contrib, to_tensor(offsets), to_tensor(ids), proj, order_tensor};
 }
 
+// Returns [image [K,H,W], alpha [H,W], image tangents [H',W',K,T], alpha tangents [H',W',T]] (pixel-major: the
+// per-pixel Jacobians) for the means' Jacobian [N, 3, T] and the values' [N, K, T] (or an empty tensor: none).
+// Tangents are computed on every `stride`-th pixel of every `stride`-th row only (H' = ceil(H / stride)).
+std::vector<at::Tensor> forward_tangents(const at::Tensor& means, const at::Tensor& radii,
+                                         const at::Tensor& opacities, const at::Tensor& values,
+                                         const at::Tensor& means_jacobian, const at::Tensor& values_jacobian,
+                                         double fx, double fy, double cx, double cy, int64_t width,
+                                         int64_t height, double near, int64_t stride) {
+  check_inputs(means, radii, opacities, values);
+  const Camera cam = make_camera(fx, fy, cx, cy, width, height, near);
+  const int64_t n = means.size(0), k = values.size(1);
+  TORCH_CHECK(means_jacobian.dim() == 3 && means_jacobian.size(0) == n && means_jacobian.size(1) == 3,
+              "rasterize_cpu: means_jacobian must be [N, 3, T]");
+  TORCH_CHECK(means_jacobian.is_contiguous() && means_jacobian.scalar_type() == means.scalar_type(),
+              "rasterize_cpu: means_jacobian must be contiguous with the inputs' dtype");
+  const int64_t n_tangents = means_jacobian.size(2);
+  TORCH_CHECK(n_tangents <= kMaxTangents, "rasterize_cpu: at most ", kMaxTangents, " tangents per pass");
+  const bool has_values_jacobian = values_jacobian.numel() > 0;
+  if (has_values_jacobian) {
+    TORCH_CHECK(values_jacobian.sizes() == at::IntArrayRef({n, k, n_tangents}),
+                "rasterize_cpu: values_jacobian must be [N, K, T]");
+    TORCH_CHECK(values_jacobian.is_contiguous() && values_jacobian.scalar_type() == means.scalar_type(),
+                "rasterize_cpu: values_jacobian must be contiguous with the inputs' dtype");
+  }
+  const auto opts = means.options();
+  at::Tensor image = at::zeros({k, height, width}, opts);
+  at::Tensor alpha = at::zeros({height, width}, opts);
+  TORCH_CHECK(stride >= 1 && kTile % stride == 0, "rasterize_cpu: the tangent stride must divide ", kTile);
+  const int64_t rows = (height + stride - 1) / stride, cols = (width + stride - 1) / stride;
+  at::Tensor image_t = at::zeros({rows, cols, k, n_tangents}, opts);
+  at::Tensor alpha_t = at::zeros({rows, cols, n_tangents}, opts);
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_cpu_forward_tangents", [&] {
+    std::vector<int64_t> tangent_channels;
+    const scalar_t* vt = has_values_jacobian ? values_jacobian.data_ptr<scalar_t>() : nullptr;
+    if (vt != nullptr) {  // the channels whose tangent is non-zero somewhere
+      std::vector<char> nonzero(k, 0);
+      for (int64_t i = 0; i < n; ++i)
+        for (int64_t c = 0; c < k; ++c)
+          for (int64_t d = 0; d < n_tangents; ++d) nonzero[c] |= vt[(i * k + c) * n_tangents + d] != scalar_t(0);
+      for (int64_t c = 0; c < k; ++c)
+        if (nonzero[c]) tangent_channels.push_back(c);
+    }
+    const Projector<scalar_t> project(means.data_ptr<scalar_t>(), radii.data_ptr<scalar_t>(),
+                                      opacities.data_ptr<scalar_t>(), cam);
+    const std::vector<int32_t> order = depth_order(project, n);
+    const int64_t m = static_cast<int64_t>(order.size());
+    std::vector<scalar_t> proj(m * kProjColumns);
+    at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) project(order[r], proj.data() + r * kProjColumns);
+    });
+    std::vector<int32_t> offsets, ids;
+    bin_tiles(proj.data(), m, cam, offsets, ids);
+    const TangentMotion<scalar_t> motion = tangent_motion(
+        means.data_ptr<scalar_t>(), means_jacobian.data_ptr<scalar_t>(), vt, k, tangent_channels, n_tangents,
+        order, cam);
+    auto run = [&](auto fixed) {
+      tangent_tiles<scalar_t, decltype(fixed)::value>(
+          values.data_ptr<scalar_t>(), k, motion, tangent_channels, n_tangents, order.data(), proj.data(),
+          offsets, ids, cam, stride, image.data_ptr<scalar_t>(), alpha.data_ptr<scalar_t>(),
+          image_t.data_ptr<scalar_t>(), alpha_t.data_ptr<scalar_t>());
+    };
+    if (n_tangents == 6)  // a pose twist
+      run(std::integral_constant<int, 6>{});
+    else
+      run(std::integral_constant<int, 0>{});
+  });
+  return {image, alpha, image_t, alpha_t};
+}
+
 // Channels whose incoming gradient is non-zero somewhere; the others contribute nothing to any gradient.
 template <typename scalar_t>
 std::vector<int64_t> active_channels(const StridedGrad<scalar_t>& grad, int64_t k, const Camera& cam) {
@@ -729,4 +957,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "Tile-based CPU rasteriser for isotropic Gaussians (forward and hand-written backward)";
   m.def("forward", &forward, "Composite values front to back; returns outputs and the state for backward");
   m.def("backward", &backward, "Gradients w.r.t. means_cam, radii, opacities and values");
+  m.def("forward_tangents", &forward_tangents,
+        "Composite values and their forward-mode tangents along directions of the means and values");
 }
