@@ -13,6 +13,9 @@ Parameters (isotropic, view-independent Gaussians, as SplaTAM and Hier-SLAM):
 
 Adam keeps per-row moments (exp_avg, exp_avg_sq): `add` appends zero moments for the new rows and `remove`
 drops the rows of the removed Gaussians, so every surviving Gaussian keeps exactly its own optimiser state.
+With `sparse=True` the optimiser is `slam.optim.SelectiveAdam`: a step updates only the Gaussians whose
+gradient is non-zero (those the view touched), and a per-row step counter (new rows at 0) joins the moments
+as row-aligned state.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from slam.optim import SelectiveAdam, dense_adam_state
 from slam.render import Camera, RenderOutput, render
 
 PARAM_NAMES = ("means", "log_radii", "opacity_logits", "colors", "embeddings")
@@ -44,12 +48,21 @@ class LearningRates:
 
 
 class GaussianMap:
-    """Per-Gaussian parameters (leaf tensors requiring grad) and their Adam optimiser."""
+    """Per-Gaussian parameters (leaf tensors requiring grad) and their Adam optimiser (dense torch Adam, or
+    `SelectiveAdam` with `sparse`: only the Gaussians with a gradient are stepped)."""
 
-    def __init__(self, dim: int, learning_rates: LearningRates, device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self,
+        dim: int,
+        learning_rates: LearningRates,
+        device: torch.device | str = "cpu",
+        *,
+        sparse: bool = False,
+    ) -> None:
         if dim < 0:
             raise ValueError(f"GaussianMap: embedding dimension must be >= 0, got {dim}")
         self.dim = dim
+        self.sparse = sparse
         self.learning_rates = learning_rates
         self.device = torch.device(device)
         empty = {
@@ -62,13 +75,15 @@ class GaussianMap:
         self.params: dict[str, Tensor] = {
             name: value.to(self.device).requires_grad_(True) for name, value in empty.items()
         }
-        self.optimizer = torch.optim.Adam(
-            [
-                {"params": [self.params[name]], "lr": getattr(learning_rates, name), "name": name}
-                for name in self._optimised()
-            ],
-            lr=learning_rates.means,
-            eps=1e-15,  # as 3DGS/SplaTAM: the gradients of single Gaussians are tiny
+        groups = [
+            {"params": [self.params[name]], "lr": getattr(learning_rates, name), "name": name}
+            for name in self._optimised()
+        ]
+        eps = 1e-15  # as 3DGS/SplaTAM: the gradients of single Gaussians are tiny
+        self.optimizer: torch.optim.Optimizer = (
+            SelectiveAdam(groups, lr=learning_rates.means, eps=eps)
+            if sparse
+            else torch.optim.Adam(groups, lr=learning_rates.means, eps=eps)
         )
 
     def _optimised(self) -> tuple[str, ...]:
@@ -116,7 +131,8 @@ class GaussianMap:
 
     # ----- structure changes -------------------------------------------------------------------------------
     def add(self, new: dict[str, Tensor]) -> None:
-        """Append Gaussians (a row per Gaussian in every parameter); their Adam moments start at zero."""
+        """Append Gaussians (a row per Gaussian in every parameter); their Adam moments (and, sparse, step
+        counts) start at zero."""
         count = _check_rows(new, self.dim)
         if count == 0:
             return
@@ -150,8 +166,9 @@ class GaussianMap:
             state = self.optimizer.state.pop(old, None)
             group["params"] = [fresh]
             if state:
-                for key in ("exp_avg", "exp_avg_sq"):
-                    state[key] = change_moment(state[key], name).contiguous()
+                for key, value in state.items():
+                    if value.dim() > 0:  # row-aligned: the moments, and SelectiveAdam's per-row steps [N]
+                        state[key] = change_moment(value, name).contiguous()
                 self.optimizer.state[fresh] = state
 
     def _group(self, name: str) -> dict | None:
@@ -186,6 +203,7 @@ class GaussianMap:
 
     # ----- checkpoints -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
+        """Parameters and optimiser state (sparse: per-row "step" tensors [N] instead of scalars)."""
         return {
             "dim": self.dim,
             "params": {name: value.detach().clone() for name, value in self.params.items()},
@@ -194,6 +212,8 @@ class GaussianMap:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore `state_dict()` exactly; a dense checkpoint also loads into a sparse map (every row then
+        counts the dense steps), a sparse one into a dense map only where all rows took the same steps."""
         if state["dim"] != self.dim:
             raise ValueError(f"checkpoint map has embedding dimension {state['dim']}, this map {self.dim}")
         _check_rows(state["params"], self.dim)
@@ -202,8 +222,17 @@ class GaussianMap:
             group = self._group(name)
             if group is not None:
                 group["params"] = [self.params[name]]
+        saved = copy.deepcopy(state["optimizer"])
+        if not self.sparse:
+            saved = dense_adam_state(saved)
+        # Hyper-parameters this optimiser needs but the checkpoint's kind lacks (dense <-> sparse) keep
+        # their current values; everything the checkpoint has wins.
+        saved["param_groups"] = [
+            {**{k: v for k, v in current.items() if k != "params"}, **group}
+            for current, group in zip(self.optimizer.param_groups, saved["param_groups"], strict=True)
+        ]
         self.optimizer.state.clear()
-        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+        self.optimizer.load_state_dict(saved)
 
 
 def _check_rows(params: dict[str, Tensor], dim: int) -> int:
