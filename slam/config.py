@@ -29,6 +29,7 @@ from treegen.atomic import atomic_write_text
 from treegen.errors import TreegenError
 
 TRACKING_METHODS = ("lm", "adam")
+JACOBIANS = ("analytic", "fd")
 BACKEND_NAMES = ("auto", "torch", "cpu", "gsplat")
 MODES = ("rgbd", "mono")
 
@@ -56,12 +57,22 @@ class TrackingConfig:
     trial step); the loop stops earlier when a step no longer lowers the loss."""
     lm_damping: float = 1e-3
     """Initial LM damping lambda, relative to the diagonal of J^T W J."""
+    jacobian: Literal["analytic", "fd"] = "analytic"
+    """LM's Jacobian of the map residuals: "analytic" from forward-mode derivatives carried through the same
+    render pass (slam.render.rasterize_jacobian; one pass per iteration), "fd" from 6 extra
+    finite-difference renders of step `lm_fd_step` (the former method, kept for comparison)."""
+    jacobian_stride: int = 1
+    """Analytic Jacobian: only every `jacobian_stride`-th pixel of every `jacobian_stride`-th row enters the
+    normal equations (1, 2, 4, 8 or 16); the step is still accepted on the loss over all pixels."""
     lm_fd_step: float = 1e-3
     """Finite-difference step of the twist for the Jacobian (radians and metres). The 7scenes preset uses
     1e-4: on Kinect frames a small rotation and a translation change the image almost alike, and the 1e-3
     step's Jacobian confused the two (7-Scenes redkitchen 0-399: ATE 3.69 -> 3.43 cm)."""
     lm_min_improvement: float = 1e-4
     """LM stops when an accepted step lowers the loss by less than this fraction."""
+    lm_min_step: float = 1e-5
+    """LM stops when its next step is below this in every twist component (radians and metres: 0.01 mm,
+    0.6 millidegrees), without rendering it."""
     lm_huber_color: float = 0.1
     """Colour residual (per channel, [0, 1] units, before `color_weight`) beyond which LM's IRLS weights
     switch from least squares to the L1 regime of the tracking loss."""
@@ -115,12 +126,15 @@ class TrackingConfig:
 
     def __post_init__(self) -> None:
         _check_choice(self, "method", TRACKING_METHODS)
+        _check_choice(self, "jacobian", JACOBIANS)
+        _check_choice(self, "jacobian_stride", (1, 2, 4, 8, 16))
         _check_positive(
             self, "adam_iterations", "lm_iterations", "rotation_lr", "translation_lr", "lm_fd_step",
             "odometry_max_depth_difference",
         )  # fmt: skip
         _check_non_negative(
-            self, "lm_damping", "lm_min_improvement", "lm_huber_color", "lm_huber_depth", "depth_weight",
+            self, "lm_damping", "lm_min_improvement", "lm_min_step", "lm_huber_color", "lm_huber_depth",
+            "depth_weight",
             "color_weight", "coarse_levels", "odometry_weight", "odometry_smoothing",
         )  # fmt: skip
         _check_unit_interval(self, "silhouette_threshold")
@@ -130,6 +144,10 @@ class TrackingConfig:
 class MappingConfig:
     """Map optimisation over keyframes with the poses fixed (paper III-D "Mapping")."""
 
+    frames: Literal["keyframes", "all"] = "keyframes"
+    """Which frames get a mapping round: "keyframes" (see KeyframeConfig: every `every`-th frame, or earlier
+    when the frame shows new geometry) or "all" (SplaTAM: every frame). Frames without a round still get
+    Gaussians where the map is empty, so tracking the next frame sees them."""
     iterations: int = 20
     """Adam steps per mapping round (Hier-SLAM: 60 on a GPU; 20 fits the 3 s/frame CPU budget at 160x120)."""
     first_frame_iterations: int = 100
@@ -159,9 +177,25 @@ class MappingConfig:
     """Adam learning rate of the opacity logits (SplaTAM)."""
     color_lr: float = 2.5e-3
     """Adam learning rate of the RGB colours (stored as raw values clamped to [0, 1]; SplaTAM)."""
+    bundle_adjustment: bool = False
+    """Keyframe bundle adjustment: a round also optimises the poses of the keyframes in its window and of
+    the current frame, the oldest view of the window held fixed (the gauge; MonoGS); the trajectory keeps
+    the adjusted poses."""
+    pose_translation_lr: float = 5e-4
+    """Adam learning rate of the adjusted poses' translations (metres per step scale)."""
+    pose_rotation_lr: float = 2.5e-4
+    """Adam learning rate of the adjusted poses' rotations (radians per step scale)."""
+    sparse_adam: bool = False
+    """Adam steps only the Gaussians with a gradient (gsplat's SelectiveAdam; unseen ones keep their
+    state). Off: on CPU a view reaches nearly all of a room-sized map; the row gathers cost more than they
+    save."""
 
     def __post_init__(self) -> None:
-        _check_positive(self, "iterations", "means_lr", "log_radii_lr", "opacity_lr", "color_lr")
+        _check_positive(
+            self, "iterations", "means_lr", "log_radii_lr", "opacity_lr", "color_lr", "pose_translation_lr",
+            "pose_rotation_lr",
+        )  # fmt: skip
+        _check_choice(self, "frames", ("keyframes", "all"))
         _check_non_negative(
             self, "first_frame_iterations", "final_iterations", "depth_weight", "color_weight"
         )
@@ -234,8 +268,13 @@ class PruneConfig:
 class KeyframeConfig:
     """Keyframes and their overlap-based selection for mapping (SplaTAM)."""
 
-    every: int = 5
-    """Every `every`-th frame becomes a keyframe (SplaTAM: 5); the first frame always is one."""
+    every: int = 3
+    """A frame becomes a keyframe at the latest `every` frames after the previous one (SplaTAM: every 5th,
+    mapping every frame); the first frame always is one. With mapping on keyframes only, 3 keeps the
+    synthetic room's map quality at a third of the mapping work (docs/results.md)."""
+    new_geometry: float = 0.05
+    """... or earlier, when more than this fraction of its valid-depth pixels is missing from the map (the
+    pixels densification fills): the camera sees new surfaces, which need a mapping round. 1 turns it off."""
     window: int = 8
     """Frames each mapping round draws from: the current frame, the latest keyframe and the window - 2
     keyframes that overlap the current view most (SplaTAM: 24 at 60 iterations; fewer iterations here)."""
@@ -251,6 +290,7 @@ class KeyframeConfig:
 
     def __post_init__(self) -> None:
         _check_positive(self, "every", "overlap_samples")
+        _check_unit_interval(self, "new_geometry")
         _check_choice(self, "selection", ("best", "random"))
         if self.window < 2:
             raise ConfigError(
@@ -333,8 +373,6 @@ class SlamConfig:
     """"rgbd": depth from the sensor; "mono": colour only, depth from `mono.prior` (paper III-C)."""
     mono: MonoConfig = field(default_factory=MonoConfig)
     """Settings of the monocular mode (ignored in rgbd mode)."""
-    map_every: int = 1
-    """Run a mapping round (densify, optimise, prune) on every `map_every`-th frame; tracking runs always."""
     max_gaussians: int | None = None
     """Upper bound on the map size; above it the lowest-opacity Gaussians are removed. None: unbounded."""
     backend: Literal["auto", "torch", "cpu", "gsplat"] = "auto"
@@ -345,7 +383,6 @@ class SlamConfig:
     """Seed of the system's random generator (keyframe draws, decoder initialisation)."""
 
     def __post_init__(self) -> None:
-        _check_positive(self, "map_every")
         _check_choice(self, "backend", BACKEND_NAMES)
         _check_choice(self, "mode", MODES)
         if self.max_gaussians is not None and self.max_gaussians < 1:
@@ -503,11 +540,10 @@ def _check_unit_interval(config: Any, *names: str) -> None:
             raise ConfigError(f"{_field(config, name)} must be in [0, 1], got {getattr(config, name)!r}")
 
 
-def _check_choice(config: Any, name: str, choices: tuple[str, ...]) -> None:
+def _check_choice(config: Any, name: str, choices: tuple[object, ...]) -> None:
     if getattr(config, name) not in choices:
-        raise ConfigError(
-            f"{_field(config, name)} must be one of {', '.join(choices)}, got {getattr(config, name)!r}"
-        )
+        allowed = ", ".join(map(str, choices))
+        raise ConfigError(f"{_field(config, name)} must be one of {allowed}, got {getattr(config, name)!r}")
 
 
 def _field(config: Any, name: str) -> str:

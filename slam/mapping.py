@@ -28,7 +28,7 @@ from slam.config import DensifyConfig, MappingConfig, MonoConfig, PruneConfig
 from slam.gaussians import GaussianMap, gaussians_from_pixels
 from slam.keyframes import Keyframe
 from slam.metrics.image import ssim
-from slam.pose import invert_pose
+from slam.pose import invert_pose, se3_exp
 from slam.render import Camera
 from slam.semantics import SemanticLoss
 from treegen.errors import TreegenError
@@ -43,6 +43,24 @@ class MappingStats:
     iterations: int = 0
     seconds: float = 0.0
     losses: dict[str, float] = field(default_factory=dict)  # mean of each term over the round
+    forward_seconds: float = 0.0  # renders and losses
+    backward_seconds: float = 0.0
+    optimizer_seconds: float = 0.0  # the Adam steps of the map, decoder and prior scales
+
+
+def missing_pixels(
+    gmap: GaussianMap, view: Keyframe, camera: Camera, config: DensifyConfig, backend: str
+) -> Tensor:  # [H, W] bool
+    """Valid-depth pixels the map does not explain at the view's pose (all of them on an empty map)."""
+    depth = view.depth
+    if len(gmap) == 0:
+        return depth[0] > 0
+    with torch.no_grad():
+        out = gmap.render(camera, view.world_to_camera, semantics=False, backend=backend)
+    rendered = out.depth[0]
+    error = (depth[0] - rendered).abs() * (depth[0] > 0)
+    behind = (rendered > depth[0]) & (error > config.depth_error_factor * error.median())
+    return ((out.silhouette[0] < config.silhouette_threshold) | behind) & (depth[0] > 0)
 
 
 def densify(
@@ -51,19 +69,10 @@ def densify(
     camera: Camera,
     config: DensifyConfig,
     embedding_image: Tensor,  # [dim, H, W] initial embedding per pixel
-    backend: str,
+    missing: Tensor,  # [H, W] bool, from `missing_pixels`
 ) -> int:  # number of Gaussians added
-    """Add Gaussians where the map does not explain the current frame (or everywhere on an empty map)."""
+    """Add Gaussians on the `missing` pixels of the view."""
     depth = view.depth
-    if len(gmap) == 0:
-        missing = depth[0] > 0
-    else:
-        with torch.no_grad():
-            out = gmap.render(camera, view.world_to_camera, semantics=False, backend=backend)
-        rendered = out.depth[0]
-        error = (depth[0] - rendered).abs() * (depth[0] > 0)
-        behind = (rendered > depth[0]) & (error > config.depth_error_factor * error.median())
-        missing = ((out.silhouette[0] < config.silhouette_threshold) | behind) & (depth[0] > 0)
     new = gaussians_from_pixels(
         view.color, depth, invert_pose(view.world_to_camera), camera, missing,
         pixel_stride=config.pixel_stride, radius_scale=config.radius_scale,
@@ -85,9 +94,12 @@ def mapping_loss(
     backend: str,
     prior_regularizer_weight: float = 0.0,
     generator: torch.Generator | None = None,
+    world_to_camera: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
+    """The loss of one view; `world_to_camera` (default: the view's) may carry a pose gradient."""
     semantics = semantic_loss is not None and view.targets is not None
-    out = gmap.render(camera, view.world_to_camera, semantics=semantics, backend=backend)
+    pose = view.world_to_camera if world_to_camera is None else world_to_camera
+    out = gmap.render(camera, pose, semantics=semantics, backend=backend)
     # Monocular with correction: the prior's scale and shift are optimised with the map (paper III-C).
     target = view.depth if view.scale_shift is None else view.scale_shift(view.prior)
     valid = (target[0] > 0) & view.depth_supervised
@@ -124,13 +136,17 @@ def optimize_map(
     frame_index: int,
     backend: str,
     prior: MonoConfig | None = None,
+    adjust_poses: Sequence[int] = (),
     on_step: Callable[[], None] | None = None,
 ) -> MappingStats:
     """`iterations` Adam steps on the map, each on a random view of `views`; with `prior` (monocular), the
     views' prior scales and shifts are optimised too (Adam state per round) and their depths refreshed.
-    `views` is only indexed (and, with `prior`, iterated), so it may build each view when asked for it;
-    `on_step` is called after every step (progress bars)."""
+    The poses of the views at positions `adjust_poses` are optimised with the map (keyframe bundle
+    adjustment, `PoseAdjustment`) and written back to them. `views` is only indexed (and, with `prior` or
+    `adjust_poses`, iterated), so it may build each view when asked for it; `on_step` is called after every
+    step (progress bars)."""
     started = time.perf_counter()
+    poses = PoseAdjustment.of(views, adjust_poses, config) if adjust_poses else None
     sums: dict[str, float] = {}
     aligned = [] if prior is None else [view for view in views if view.scale_shift is not None]
     prior_optimizer = None
@@ -138,12 +154,15 @@ def optimize_map(
         parameters = [p for view in aligned for p in view.scale_shift.parameters()]
         prior_optimizer = torch.optim.Adam(parameters, lr=prior.scale_shift_lr)
     regularizer_weight = 0.0 if prior is None else prior.regularizer_weight
+    forward = backward = stepping = 0.0
     for iteration in range(iterations):
         pick = int(torch.randint(len(views), (1,), generator=generator))
         view = views[pick]
+        tick = time.perf_counter()
         loss, parts = mapping_loss(
             gmap, view, camera, config, semantic_loss, semantic_weight, iteration, backend,
             prior_regularizer_weight=regularizer_weight, generator=generator,
+            world_to_camera=None if poses is None else poses.pose(pick, view),
         )  # fmt: skip
         if not torch.isfinite(loss):
             terms = ", ".join(f"{k}={float(v):.4g}" for k, v in parts.items())
@@ -152,22 +171,61 @@ def optimize_map(
                 f"(view of frame {view.frame_index}): loss is {float(loss.detach())} ({terms})"
             )
         gmap.zero_grad()
-        for optimizer in (decoder_optimizer, prior_optimizer):
+        pose_optimizer = None if poses is None else poses.optimizer
+        for optimizer in (decoder_optimizer, prior_optimizer, pose_optimizer):
             if optimizer is not None:
                 optimizer.zero_grad(set_to_none=True)
+        tock = time.perf_counter()
         loss.backward()
+        stepped = time.perf_counter()
         gmap.step()
-        for optimizer in (decoder_optimizer, prior_optimizer):
+        for optimizer in (decoder_optimizer, prior_optimizer, pose_optimizer):
             if optimizer is not None:
                 optimizer.step()
+        forward, backward = forward + tock - tick, backward + stepped - tock
+        stepping += time.perf_counter() - stepped
         for key, value in parts.items():
             sums[key] = sums.get(key, 0.0) + float(value)
         if on_step is not None:
             on_step()
     for view in aligned:
         view.refresh_depth()
+    if poses is not None:
+        poses.write_back(views)
     losses = {key: value / max(iterations, 1) for key, value in sums.items()}
-    return MappingStats(iterations=iterations, seconds=time.perf_counter() - started, losses=losses)
+    return MappingStats(
+        iterations, time.perf_counter() - started, losses, forward_seconds=forward, backward_seconds=backward,
+        optimizer_seconds=stepping,
+    )  # fmt: skip
+
+
+class PoseAdjustment:
+    """Twists (rho, phi) of some views' poses, w2c = exp(rho, phi) w2c_0, optimised by Adam next to the map
+    in one round, at `pose_translation_lr` for rho and `pose_rotation_lr` for phi (fresh state per round)."""
+
+    def __init__(self, initial: dict[int, Tensor], config: MappingConfig) -> None:  # position -> [4, 4]
+        self.initial = initial
+        self.rho = {position: torch.zeros(3, dtype=torch.float64, requires_grad=True) for position in initial}
+        self.phi = {position: torch.zeros(3, dtype=torch.float64, requires_grad=True) for position in initial}
+        self.optimizer = torch.optim.Adam([
+            {"params": list(self.rho.values()), "lr": config.pose_translation_lr},
+            {"params": list(self.phi.values()), "lr": config.pose_rotation_lr},
+        ])  # fmt: skip
+
+    @classmethod
+    def of(cls, views: Sequence[Keyframe], positions: Sequence[int], config: MappingConfig) -> PoseAdjustment:
+        return cls({position: views[position].world_to_camera.double() for position in positions}, config)
+
+    def pose(self, position: int, view: Keyframe) -> Tensor:  # [4, 4] world-to-camera
+        if position not in self.initial:
+            return view.world_to_camera
+        twist = torch.cat([self.rho[position], self.phi[position]])
+        return se3_exp(twist) @ self.initial[position]
+
+    def write_back(self, views: Sequence[Keyframe]) -> None:
+        with torch.no_grad():
+            for position in self.initial:
+                views[position].world_to_camera = self.pose(position, views[position]).detach().clone()
 
 
 def prune(gmap: GaussianMap, config: PruneConfig, scene_radius: float) -> int:

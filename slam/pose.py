@@ -71,6 +71,19 @@ def se3_exp(xi: Tensor) -> Tensor:  # [6] (rho, phi) -> [4, 4]
     return torch.cat([top, bottom], dim=0)
 
 
+def point_twist_jacobian(points: Tensor) -> Tensor:  # [N, 3] -> [N, 3, 6]
+    """d (exp(xi) p) / d xi at xi = 0 for the twist xi = (rho, phi) of `se3_exp` applied on the left:
+    [I | -[p]x], since exp(xi) p = p + rho + phi x p to first order."""
+    x, y, z = points.unbind(1)
+    zero, one = torch.zeros_like(x), torch.ones_like(x)
+    rows = (
+        (one, zero, zero, zero, z, -y),
+        (zero, one, zero, -z, zero, x),
+        (zero, zero, one, y, -x, zero),
+    )
+    return torch.stack([torch.stack(row, dim=1) for row in rows], dim=1)
+
+
 def se3_log(pose: Tensor) -> Tensor:  # [4, 4] -> [6] (rho, phi)
     phi = so3_log(pose[:3, :3])
     _, b, c = _so3_coefficients(phi)

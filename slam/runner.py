@@ -21,6 +21,7 @@ import math
 import signal
 import statistics
 import threading
+import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ from slam.resources import configs_dir, preset_names
 from slam.semantics import SemanticCodec, build_codec
 from slam.synth import SynthConfig, write_scene
 from slam.system import FrameResult, SlamSystem, progress_text
+from slam.timing import Stopwatch, add_sections
 from slam.visualize import default_render_frames, write_renders, write_trajectory_plot
 from treegen.atomic import atomic_open, atomic_write_text
 from treegen.errors import TreegenError
@@ -133,9 +135,11 @@ class RunTiming:
     mapping_iterations: int = 0
     refine_seconds: float = 0.0  # the final refinement (slam.system.SlamSystem.refine)
     refine_iterations: int = 0
+    sections: dict[str, float] = field(default_factory=dict)  # seconds by slam.timing.SECTIONS
 
     def add(self, result: FrameResult) -> None:
         self.frame_seconds.append(result.seconds)
+        self.sections = add_sections(self.sections, result.sections)
         if result.tracking is not None:
             self.tracking_seconds += result.tracking.seconds
             self.tracking_iterations += result.tracking.iterations
@@ -156,6 +160,7 @@ class RunTiming:
             "refine_iterations": self.refine_iterations,
             "refine_s": self.refine_seconds,
             "wall_s": math.fsum(self.frame_seconds) + self.refine_seconds,
+            "time_s": add_sections(self.sections, {"refine": self.refine_seconds}),
         }
 
 
@@ -356,10 +361,13 @@ def _process_frames(
         range(done, len(sequence)), desc="slam", unit="frame", disable=not progress, initial=done,
         total=len(sequence),
     )  # fmt: skip
+    io = Stopwatch()
     with _DeferredInterrupt() as interrupt:
         for i in bar:
             try:
-                result = system.process(sequence.frame(i))
+                with io.timed():
+                    frame = sequence.frame(i)
+                result = system.process(frame)
             except TreegenError as exc:
                 bar.close()
                 raise RunError(
@@ -370,7 +378,10 @@ def _process_frames(
             bar.set_postfix_str(progress_text(result))
             done = system.frames_processed
             if interrupt.requested or done % settings.checkpoint_every == 0 or done == len(sequence):
-                save_checkpoint(out, system, settings, timing)
+                with io.timed():
+                    save_checkpoint(out, system, settings, timing)
+                timing.sections = add_sections(timing.sections, {"io": io.seconds})
+                io = Stopwatch()
             if interrupt.requested:
                 bar.close()
                 print(
@@ -491,6 +502,7 @@ def _write_outputs(
     out: Path,
 ) -> dict[str, Any]:
     """Final outputs; metrics.json last, so its presence marks a finished run."""
+    started = time.perf_counter()
     trajectory = system.trajectory()
     write_tum(out / TRAJECTORY, trajectory)
     write_ply(out / "map.ply", system.map, codec.kind)
@@ -506,6 +518,7 @@ def _write_outputs(
     )
     alignment = str(metrics["ate_alignment"])
     write_trajectory_plot(out / "trajectory.png", trajectory.poses, sequence.gt_poses(), alignment)
+    metrics["time_s"] = add_sections(metrics["time_s"], {"evaluation": time.perf_counter() - started})
     with atomic_open(out / METRICS, "w") as f:
         json.dump(metrics, f, indent=2, allow_nan=False)
         f.write("\n")
@@ -538,6 +551,12 @@ def format_summary(metrics: dict[str, Any]) -> str:
         for key, label, template in SUMMARY_KEYS
         if key in metrics
     ]
+    sections = metrics.get("time_s") or {}
+    total = sum(sections.values())
+    if total > 0:
+        shares = sorted(sections.items(), key=lambda item: -item[1])
+        split = ", ".join(f"{name} {100 * sec / total:.0f}%" for name, sec in shares if sec > 0)
+        rows.append(("time split", split))
     width = max(len(label) for label, _ in rows) if rows else 0
     return "\n".join(f"{label:<{width}}  {value}" for label, value in rows)
 

@@ -1,4 +1,4 @@
-"""The SLAM loop: track every frame, map every `map_every`-th, keep keyframes, checkpoint exactly.
+"""The SLAM loop: track every frame, map the keyframes, checkpoint exactly.
 
 RGB-D (`mode: rgbd`) reads depth from the sensor; monocular (`mode: mono`) takes it from a depth prior
 (`SlamSystem(..., depth_prior=open_depth_prior(...))`) aligned to the map as slam.mono describes.
@@ -11,9 +11,10 @@ RGB-D (`mode: rgbd`) reads depth from the sensor; monocular (`mode: mono`) takes
 
 First frame: its pose is the GT pose when the dataset has one (SplaTAM's convention, so estimates live in the
 GT frame), else the identity; the map is initialised from it and optimised `first_frame_iterations` times.
-Later frames: constant-velocity prediction, tracking (slam.tracking), then on every `map_every`-th frame a
-mapping round (slam.mapping) on the current frame and the selected keyframes (slam.keyframes). Every
-`keyframes.every`-th frame is stored as a keyframe.
+Later frames: constant-velocity prediction, tracking (slam.tracking), Gaussians added where the map is
+empty, and on keyframes (at most `keyframes.every` frames apart, earlier when the frame shows new geometry;
+with `mapping.frames: all` on every frame) a mapping round (slam.mapping) on the current frame and the
+selected keyframes (slam.keyframes).
 """
 
 from __future__ import annotations
@@ -33,13 +34,14 @@ from slam.config import SlamConfig
 from slam.data import Frame, Sequence
 from slam.gaussians import GaussianMap, LearningRates
 from slam.keyframes import Keyframe, sample_points, select_keyframes
-from slam.mapping import MappingStats, densify, optimize_map, prune
+from slam.mapping import MappingStats, densify, missing_pixels, optimize_map, prune
 from slam.metrics.trajectory import Trajectory
 from slam.mono import Alignment, align_prior, placeholder_depth, scale_shift_module
 from slam.pose import constant_velocity, invert_pose
 from slam.priors import DepthPrior, ScaleShift
 from slam.render import Camera, resolve_backend
 from slam.semantics import SemanticCodec, SemanticLoss, SemanticTargets
+from slam.timing import Stopwatch
 from slam.tracking import FrozenMap, OdometryReference, TrackingResult, TrackingTarget, best_start, track
 from treegen.errors import TreegenError
 
@@ -65,6 +67,7 @@ class FrameResult:
     gaussians: int  # map size after the frame
     seconds: float  # wall time of the whole frame
     keyframe: bool
+    sections: dict[str, float] = field(default_factory=dict)  # `seconds` split as slam.timing.SECTIONS
 
     @property
     def tracking_ms_per_iter(self) -> float | None:
@@ -77,6 +80,32 @@ class FrameResult:
         if self.mapping is None or self.mapping.iterations == 0:
             return None
         return 1000.0 * self.mapping.seconds / self.mapping.iterations
+
+
+@dataclass
+class _FrameClocks:
+    """The parts of a frame that no stage result times itself."""
+
+    densify_prune: Stopwatch = field(default_factory=Stopwatch)
+    keyframe_selection: Stopwatch = field(default_factory=Stopwatch)
+
+    def sections(
+        self, tracking: TrackingResult | None, mapping: MappingStats | None, seconds: float
+    ) -> dict[str, float]:
+        """The frame's `seconds` by slam.timing section ("other": what no section covers)."""
+        parts = {
+            "densify_prune": self.densify_prune.seconds,
+            "keyframe_selection": self.keyframe_selection.seconds,
+        }
+        if tracking is not None:
+            parts["tracking_render"] = tracking.render_seconds
+            parts["tracking_solve"] = tracking.seconds - tracking.render_seconds
+        if mapping is not None:
+            parts["mapping_forward"] = mapping.forward_seconds
+            parts["mapping_backward"] = mapping.backward_seconds
+            parts["mapping_optimizer"] = mapping.optimizer_seconds
+        parts["other"] = max(seconds - sum(parts.values()), 0.0)
+        return parts
 
 
 @dataclass
@@ -116,7 +145,7 @@ class SlamSystem:
         dim = 0 if self.codec is None else self.codec.dim
         m, s = config.mapping, config.semantics
         rates = LearningRates(m.means_lr, m.log_radii_lr, m.opacity_lr, m.color_lr, s.embedding_lr)
-        self.map = GaussianMap(dim, rates, self.device)
+        self.map = GaussianMap(dim, rates, self.device, sparse=config.mapping.sparse_adam)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.semantic_loss: SemanticLoss | None = None
         self.decoder_optimizer: torch.optim.Optimizer | None = None
@@ -217,15 +246,25 @@ class SlamSystem:
         view.world_to_camera = w2c
         if self.mono and not first:
             self._set_monocular_depth(view, w2c, final=True)
-        added = pruned = 0
+        if first:
+            self.scene_radius = float(view.depth.max()) / SCENE_RADIUS_DEPTH_RATIO
+        clocks = _FrameClocks()
+        with clocks.densify_prune.timed():
+            missing = missing_pixels(self.map, view, self.camera, self.config.densify, self.backend)
+        with clocks.keyframe_selection.timed():
+            is_keyframe = first or self._wants_keyframe(missing, view)
+        with clocks.densify_prune.timed():
+            added = densify(
+                self.map, view, self.camera, self.config.densify, self._embedding_image(view), missing
+            )
+            pruned = self.map.enforce_budget(self.config.max_gaussians)
         mapping = None
-        if first or self.frames_processed % self.config.map_every == 0:
-            if first:
-                self.scene_radius = float(view.depth.max()) / SCENE_RADIUS_DEPTH_RATIO
-            added, pruned, mapping = self._map(view, first)
-        is_keyframe = first or self.frames_processed % self.config.keyframes.every == 0
+        if is_keyframe or self.config.mapping.frames == "all":
+            more_pruned, mapping = self._map(view, first, clocks)
+            pruned += more_pruned
         if is_keyframe:
             self.keyframes.append(view)
+        w2c = view.world_to_camera  # bundle adjustment may have moved it
         if self.config.tracking.odometry_weight > 0.0 and not self.mono:
             self.odometry_reference = OdometryReference.from_view(
                 view.color, view.depth, w2c, self.camera, self.config.tracking.odometry_smoothing
@@ -233,10 +272,11 @@ class SlamSystem:
         self.history.frame_indices.append(int(frame.index))
         self.history.timestamps.append(float(frame.timestamp))
         self.history.world_to_camera.append(w2c.cpu())
+        seconds = time.perf_counter() - started
         return FrameResult(
             index=int(frame.index), camera_to_world=invert_pose(w2c).numpy(), tracking=tracking,
-            mapping=mapping, added=added, pruned=pruned, gaussians=len(self.map),
-            seconds=time.perf_counter() - started, keyframe=is_keyframe,
+            mapping=mapping, added=added, pruned=pruned, gaussians=len(self.map), seconds=seconds,
+            keyframe=is_keyframe, sections=clocks.sections(tracking, mapping, seconds),
         )  # fmt: skip
 
     def _predicted_pose(self) -> Tensor:  # [4, 4] world-to-camera of the constant-velocity model
@@ -249,6 +289,7 @@ class SlamSystem:
         config = self.config.tracking
         if not view.depth_supervised:
             config = replace(config, depth_weight=0.0)
+        started = time.perf_counter()
         frozen = FrozenMap.from_params(self.map.params)
         start = initial
         if config.zero_velocity_fallback:
@@ -258,6 +299,8 @@ class SlamSystem:
             result = track(frozen, target, self.camera, start, config, self.backend, self.odometry_reference)
         except FloatingPointError as exc:
             raise SlamError(f"tracking diverged at frame {view.frame_index}: {exc}") from None
+        # The start-pose choice counts as tracking: its renders and the rest.
+        result = replace(result, seconds=time.perf_counter() - started, render_seconds=frozen.clock.seconds)
         if result.mask_pixels == 0:
             log.warning(
                 "frame %d: the map covers none of the frame's valid-depth pixels; "
@@ -266,35 +309,54 @@ class SlamSystem:
             )
         return result
 
-    def _map(self, view: Keyframe, first: bool) -> tuple[int, int, MappingStats]:
+    def _wants_keyframe(self, missing: Tensor, view: Keyframe) -> bool:
+        """`keyframes.every` frames since the last keyframe, or new geometry in view (KeyframeConfig)."""
+        positions = self.history.frame_indices
+        last = len(positions) - 1 - positions[::-1].index(self.keyframes[-1].frame_index)
+        if self.frames_processed - last >= self.config.keyframes.every:
+            return True
+        valid = int((view.depth[0] > 0).sum())
+        return valid > 0 and int(missing.sum()) > self.config.keyframes.new_geometry * valid
+
+    def _map(self, view: Keyframe, first: bool, clocks: _FrameClocks) -> tuple[int, MappingStats]:
+        """A mapping round on the view and its keyframe window; (Gaussians pruned, stats)."""
         config = self.config
-        added = densify(
-            self.map, view, self.camera, config.densify, self._embedding_image(view), self.backend
-        )
-        pruned = self.map.enforce_budget(config.max_gaussians)
         views = [view]
-        if not first:
-            points = sample_points(
-                view.depth,
-                invert_pose(view.world_to_camera),
-                self.camera,
-                config.keyframes.overlap_samples,
-                self.generator,
-            )
-            chosen = select_keyframes(
-                self.keyframes, points, self.camera, config.keyframes.window,
-                config.keyframes.selection, self.generator,
-            )  # fmt: skip
-            views += [self.keyframes[i] for i in chosen]
+        with clocks.keyframe_selection.timed():
+            if not first:
+                views += [self.keyframes[i] for i in self._keyframe_window(view)]
         iterations = config.mapping.first_frame_iterations if first else config.mapping.iterations
+        adjusted = self._adjusted_views(views) if config.mapping.bundle_adjustment else []
         stats = optimize_map(
             self.map, views, self.camera, config.mapping, iterations, self.generator,
             semantic_loss=self.semantic_loss, semantic_weight=config.semantics.weight,
             decoder_optimizer=self.decoder_optimizer, frame_index=view.frame_index, backend=self.backend,
-            prior=config.mono if self.mono else None,
+            prior=config.mono if self.mono else None, adjust_poses=adjusted,
         )  # fmt: skip
-        pruned += prune(self.map, config.prune, self.scene_radius)
-        return added, pruned, stats
+        for position in adjusted:  # the trajectory follows the adjusted keyframes
+            adjusted_view = views[position]
+            if adjusted_view is not view:
+                at = self.history.frame_indices.index(adjusted_view.frame_index)
+                self.history.world_to_camera[at] = adjusted_view.world_to_camera.cpu()
+        with clocks.densify_prune.timed():
+            return prune(self.map, config.prune, self.scene_radius), stats
+
+    @staticmethod
+    def _adjusted_views(views: list[Keyframe]) -> list[int]:
+        """Positions in `views` whose poses a bundle-adjusting round optimises: all but the oldest frame
+        (which holds the gauge); none when the window has a single view."""
+        oldest = min(range(len(views)), key=lambda position: views[position].frame_index)
+        return [position for position in range(len(views)) if position != oldest]
+
+    def _keyframe_window(self, view: Keyframe) -> list[int]:
+        """Indices of the keyframes the round on `view` optimises besides it (slam.keyframes)."""
+        config = self.config.keyframes
+        points = sample_points(
+            view.depth, invert_pose(view.world_to_camera), self.camera, config.overlap_samples, self.generator
+        )
+        return select_keyframes(
+            self.keyframes, points, self.camera, config.window, config.selection, self.generator
+        )
 
     # ----- inputs ------------------------------------------------------------------------------------------
     def _prepare(self, frame: Frame) -> Keyframe:

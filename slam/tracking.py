@@ -28,15 +28,16 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from slam.config import TrackingConfig
-from slam.pose import invert_pose, se3_exp
-from slam.render import Camera, rasterize
+from slam.pose import invert_pose, point_twist_jacobian, se3_exp
+from slam.render import Camera, check_gaussians, rasterize, rasterize_jacobian
+from slam.timing import Stopwatch
 
 # LM retries a rejected step this many times with a larger damping before giving up for the frame.
 LM_MAX_REJECTIONS = 4
@@ -51,16 +52,21 @@ class TrackingResult:
     renders: int  # render passes (Adam: forward + backward each)
     seconds: float
     mask_pixels: int  # pixels in M at the initial pose; 0 means the map does not cover the frame
+    render_seconds: float = 0.0  # of `seconds`, in render passes (the rest: residuals and the LM solve)
 
 
 @dataclass(frozen=True)
 class FrozenMap:
-    """The detached map as tracking renders it: colour + camera depth only."""
+    """The detached map as tracking renders it: colour + camera depth only. `clock` sums its render time."""
 
     means: Tensor  # [N, 3]
     radii: Tensor  # [N]
     opacities: Tensor  # [N]
     colors: Tensor  # [N, 3]
+    clock: Stopwatch = field(default_factory=Stopwatch, compare=False, repr=False)
+
+    def __post_init__(self) -> None:  # checked once: the renders of a rigid motion of them skip the checks
+        check_gaussians(self.means, self.radii, self.opacities, self.colors)
 
     @classmethod
     def from_params(cls, params: dict[str, Tensor]) -> FrozenMap:
@@ -76,7 +82,27 @@ class FrozenMap:
         w2c = world_to_camera.to(self.means)
         means_cam = self.means @ w2c[:3, :3].T + w2c[:3, 3]
         values = torch.cat([self.colors, means_cam[:, 2:3]], dim=1)
-        return rasterize(means_cam, self.radii, self.opacities, values, camera, backend=backend)
+        with self.clock.timed():
+            return rasterize(
+                means_cam, self.radii, self.opacities, values, camera, backend=backend, validate=False
+            )
+
+    def render_jacobian(
+        self, world_to_camera: Tensor, camera: Camera, backend: str, stride: int = 1
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # [4, H, W], [H, W], [H', W', 4, 6], [H', W', 6]
+        """`render` and its Jacobian w.r.t. the twist xi of exp(xi) world_to_camera in the same pass, on
+        every `stride`-th pixel and row (slam.render.rasterize_jacobian)."""
+        w2c = world_to_camera.to(self.means)
+        means_cam = self.means @ w2c[:3, :3].T + w2c[:3, 3]
+        values = torch.cat([self.colors, means_cam[:, 2:3]], dim=1)
+        means_jacobian = point_twist_jacobian(means_cam)  # [N, 3, 6]
+        colour_jacobian = means_jacobian.new_zeros(len(means_cam), 3, 6)  # colours do not move with the pose
+        values_jacobian = torch.cat([colour_jacobian, means_jacobian[:, 2:3]], dim=1)
+        with self.clock.timed():
+            return rasterize_jacobian(
+                means_cam, self.radii, self.opacities, values, means_jacobian, values_jacobian, camera,
+                stride=stride, backend=backend, validate=False,
+            )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -116,10 +142,35 @@ class OdometryReference:
 @dataclass(frozen=True)
 class OdometryTerm:
     """The frame-to-frame term of one frame's tracking: the previous frame and this frame, both smoothed by
-    `TrackingConfig.odometry_smoothing`."""
+    `TrackingConfig.odometry_smoothing`, with this frame's image gradients for the analytic Jacobian."""
 
     reference: OdometryReference
     target: TrackingTarget
+    gradients: Tensor  # [2, 4, H, W] d/dx and d/dy of colour and depth (0 where depth has no valid pair)
+
+    @classmethod
+    def of(cls, reference: OdometryReference, target: TrackingTarget) -> OdometryTerm:
+        return cls(reference, target, image_gradients(target))
+
+
+def image_gradients(target: TrackingTarget) -> Tensor:  # [2, 4, H, W]
+    """Central differences along x and y of colour and depth (one-sided at the border); the depth
+    derivative is 0 unless both neighbours have valid depth (a difference with a hole is no slope)."""
+    images = torch.cat([target.color, target.depth])  # [4, H, W]
+    valid = (target.depth > 0).to(images.dtype)
+    gradients = []
+    for dim in (2, 1):  # x (columns), then y (rows)
+        size = images.shape[dim]
+        ahead = torch.arange(size, device=images.device).add(1).clamp(max=size - 1)
+        behind = torch.arange(size, device=images.device).sub(1).clamp(min=0)
+        span = (ahead - behind).clamp(min=1).to(images.dtype)
+        shape = [1, 1, 1]
+        shape[dim] = size
+        difference = (images.index_select(dim, ahead) - images.index_select(dim, behind)) / span.view(shape)
+        pair = valid.index_select(dim, ahead) * valid.index_select(dim, behind)
+        difference[3:] = difference[3:] * pair
+        gradients.append(difference)
+    return torch.stack(gradients)
 
 
 def smoothed(target: TrackingTarget, sigma: float) -> TrackingTarget:
@@ -186,6 +237,32 @@ def odometry_residuals(
     return config.odometry_weight * residual, valid
 
 
+def odometry_jacobian(
+    term: OdometryTerm, world_to_camera: Tensor, camera: Camera, config: TrackingConfig
+) -> Tensor:  # [P, 4, 6]
+    """d `odometry_residuals` / d twist (left perturbation of world_to_camera): the image gradients at the
+    warped points times d(u, v) / d xi, and for depth minus d z / d xi (the DVO Jacobian)."""
+    w2c = world_to_camera.to(term.reference.points)
+    points = term.reference.points @ w2c[:3, :3].T + w2c[:3, 3]
+    x, y = points[:, 0], points[:, 1]
+    z = points[:, 2].clamp(min=camera.near)
+    u = camera.fx * x / z + camera.cx
+    v = camera.fy * y / z + camera.cy
+    span_u, span_v = max(camera.width - 1, 1), max(camera.height - 1, 1)
+    grid = torch.stack([2.0 * u / span_u - 1.0, 2.0 * v / span_v - 1.0], dim=-1)[None, None]
+    slopes = F.grid_sample(
+        term.gradients.flatten(0, 1)[None], grid.to(term.gradients.dtype), mode="bilinear",
+        padding_mode="border", align_corners=True,
+    )[0, :, 0].view(2, 4, -1)  # fmt: skip
+    motion = point_twist_jacobian(points)  # [P, 3, 6]
+    du = camera.fx / z[:, None] * (motion[:, 0] - (x / z)[:, None] * motion[:, 2])  # [P, 6]
+    dv = camera.fy / z[:, None] * (motion[:, 1] - (y / z)[:, None] * motion[:, 2])
+    jacobian = slopes[0].T[:, :, None] * du[:, None] + slopes[1].T[:, :, None] * dv[:, None]  # [P, 4, 6]
+    jacobian[:, 3] -= motion[:, 2]
+    weights = torch.tensor([config.color_weight] * 3 + [config.depth_weight], dtype=jacobian.dtype)
+    return config.odometry_weight * jacobian * weights.to(jacobian.device)[:, None]
+
+
 def weighted_residuals(
     image: Tensor, alpha: Tensor, target: TrackingTarget, config: TrackingConfig
 ) -> Tensor:  # [4, H, W], [H, W] -> [4, H, W]
@@ -222,8 +299,8 @@ def track(
     frame-to-frame term of `odometry_residuals` at full resolution."""
     term = None
     if odometry is not None and config.odometry_weight > 0.0:
-        term = OdometryTerm(odometry, smoothed(target, config.odometry_smoothing))
-    started = time.perf_counter()
+        term = OdometryTerm.of(odometry, smoothed(target, config.odometry_smoothing))
+    started, rendering = time.perf_counter(), frozen.clock.seconds
     initial = initial_world_to_camera.double()
     optimise = _track_lm if config.method == "lm" else _track_adam
     pose, iterations, renders, coarse_initial_loss = initial, 0, 0, None
@@ -246,7 +323,7 @@ def track(
         raise FloatingPointError("tracking produced a non-finite pose")
     return TrackingResult(
         pose, loss, initial_loss if coarse_initial_loss is None else coarse_initial_loss, iterations,
-        renders, time.perf_counter() - started, mask_pixels,
+        renders, time.perf_counter() - started, mask_pixels, frozen.clock.seconds - rendering,
     )  # fmt: skip
 
 
@@ -291,7 +368,7 @@ def coarser(
     valid_share = F.avg_pool2d(valid[None], factor)[0]
     mean_depth = depth_sum / valid_share.clamp(min=1e-12)
     depth = torch.where(valid_share > 0, mean_depth, torch.zeros_like(depth_sum))
-    widened = FrozenMap(frozen.means, frozen.radii * factor, frozen.opacities, frozen.colors)
+    widened = FrozenMap(frozen.means, frozen.radii * factor, frozen.opacities, frozen.colors, frozen.clock)
     return widened, TrackingTarget(color, depth), small
 
 
@@ -333,80 +410,157 @@ def _track_adam(
     return best_pose, (best_loss if mask_pixels else 0.0), initial_loss, iterations, iterations, mask_pixels
 
 
+@dataclass(frozen=True)
+class _Evaluation:
+    """The tracking residuals at one pose, with the map part's Jacobian when it was asked for."""
+
+    residuals: Tensor  # [4, H, W] weighted map residuals
+    mask: Tensor  # [H, W] bool, M
+    odometry: Tensor  # [4, P] weighted odometry residuals (P = 0 without the term)
+    valid: Tensor  # [P] bool
+    jacobian: Tensor | None  # [H', W', 4, 6] d residuals / d twist on the stride grid (analytic only)
+
+    def loss_on(self, mask: Tensor, valid: Tensor) -> float:
+        """The L1 loss on given pixels and odometry points (those of another evaluation)."""
+        map_loss = self.residuals.abs()[:, mask].sum(dtype=torch.float64)
+        return float(map_loss + self.odometry.abs()[:, valid].sum(dtype=torch.float64))
+
+
+def residual_jacobian(
+    image: Tensor,  # [4, H, W] composited colour and depth
+    alpha: Tensor,  # [H, W]
+    image_jacobian: Tensor,  # [H', W', 4, T] of the composites on every stride-th pixel
+    alpha_jacobian: Tensor,  # [H', W', T]
+    stride: int,
+    config: TrackingConfig,
+) -> Tensor:  # [H', W', 4, T]
+    """The Jacobian of `weighted_residuals` from the render's: d(C / S) = (dC - (C / S) dS) / S when
+    normalising by the silhouette, then the channel weights."""
+    jacobian = image_jacobian
+    if config.normalize_by_silhouette:
+        silhouette = alpha[::stride, ::stride].clamp(min=1e-6)[..., None, None]  # [H', W', 1, 1]
+        normalised = image[:, ::stride, ::stride].permute(1, 2, 0)[..., None] / silhouette
+        jacobian = (image_jacobian - normalised * alpha_jacobian[:, :, None, :]) / silhouette
+    weights = torch.tensor([config.color_weight] * 3 + [config.depth_weight], dtype=jacobian.dtype)
+    return jacobian * weights.to(jacobian.device)[:, None]
+
+
 def _track_lm(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
     backend: str, odometry: OdometryTerm | None,
 ) -> tuple[Tensor, float, float, int, int, int]:  # fmt: skip
-    def residuals(pose: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """([4, H, W] map residuals, [H, W] mask, [4, P] odometry residuals, [P] valid); P = 0 without
-        odometry."""
-        image, alpha = frozen.render(pose, camera, backend)
-        if odometry is None:
-            odometry_residual = image.new_zeros(4, 0)
-            valid = torch.zeros(0, dtype=torch.bool, device=image.device)
-        else:
-            odometry_residual, valid = odometry_residuals(
-                odometry.reference, pose, odometry.target, camera, config
-            )
-        return weighted_residuals(image, alpha, target, config), loss_mask(alpha, target, config), \
-            odometry_residual, valid  # fmt: skip
+    analytic = config.jacobian == "analytic"
+    stride = config.jacobian_stride if analytic else 1
 
-    def stacked(r: Tensor, o: Tensor, mask: Tensor, valid: Tensor) -> Tensor:  # the LM residual vector
-        return torch.cat([r[:, mask].reshape(-1), o[:, valid].reshape(-1)]).double()
+    def evaluate(pose: Tensor, with_jacobian: bool) -> _Evaluation:
+        if analytic and with_jacobian:
+            image, alpha, *render_jacobian = frozen.render_jacobian(pose, camera, backend, stride)
+            jacobian = residual_jacobian(image, alpha, *render_jacobian, stride, config)
+        else:
+            (image, alpha), jacobian = frozen.render(pose, camera, backend), None
+        odometry_residual, valid = odometry_at(pose)
+        return _Evaluation(
+            weighted_residuals(image, alpha, target, config), loss_mask(alpha, target, config),
+            odometry_residual, valid, jacobian,
+        )  # fmt: skip
+
+    def odometry_at(pose: Tensor) -> tuple[Tensor, Tensor]:
+        if odometry is None:
+            return frozen.means.new_zeros(4, 0), torch.zeros(0, dtype=torch.bool, device=frozen.means.device)
+        return odometry_residuals(odometry.reference, pose, odometry.target, camera, config)
+
+    def perturbed(pose: Tensor, k: int) -> Tensor:  # the pose moved by lm_fd_step along twist axis k
+        step = torch.zeros(6, dtype=torch.float64)
+        step[k] = config.lm_fd_step
+        return se3_exp(step) @ pose
+
+    def map_rows(current: _Evaluation, pose: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
+        """(J [6, R], r [R], channel [R]) of the map residuals in the normal equations, and the number of
+        frame pixels one row stands for (stride^2)."""
+        if analytic:
+            sampled = current.mask[::stride, ::stride]
+            r = current.residuals[:, ::stride, ::stride][:, sampled].T  # [M, 4]
+            jacobian = current.jacobian[sampled]  # [M, 4, 6]
+            channel = torch.arange(4, device=r.device).repeat(r.shape[0])
+            return jacobian.reshape(-1, 6).T, r.reshape(-1), channel, stride * stride
+        r = current.residuals[:, current.mask]  # [4, M]
+        jacobian = r.new_empty(6, r.numel(), dtype=torch.float64)
+        for k in range(6):
+            image, alpha = frozen.render(perturbed(pose, k), camera, backend)
+            shifted = weighted_residuals(image, alpha, target, config)[:, current.mask]
+            jacobian[k] = ((shifted - r).reshape(-1).double()) / config.lm_fd_step
+        channel = torch.arange(4, device=r.device).repeat_interleave(r.shape[1])
+        return jacobian, r.reshape(-1).double(), channel, 1
+
+    def odometry_rows(current: _Evaluation, pose: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        r = current.odometry[:, current.valid]  # [4, P']
+        if analytic:
+            rows = odometry_jacobian(odometry, pose, camera, config)[current.valid]  # [P', 4, 6]
+            jacobian = rows.permute(1, 0, 2).reshape(-1, 6).T.double()
+        else:
+            jacobian = r.new_empty(6, r.numel(), dtype=torch.float64)
+            for k in range(6):  # finite differences: warping points costs no render
+                shifted = odometry_at(perturbed(pose, k))[0][:, current.valid]
+                jacobian[k] = ((shifted - r).reshape(-1).double()) / config.lm_fd_step
+        channel = torch.arange(4, device=r.device).repeat_interleave(r.shape[1])
+        return jacobian, r.reshape(-1).double(), channel
 
     with torch.no_grad():
         pose = initial
-        r0, mask, o0, valid = residuals(pose)
+        current = evaluate(pose, with_jacobian=True)
         renders, iterations = 1, 0
-        mask_pixels = int(mask.sum())
-        loss = float(stacked(r0, o0, mask, valid).abs().sum())
-        initial_loss = loss
-        # Per residual channel: the weighted residuals are w_color (C - C_gt) and w_depth (D - D_gt).
+        mask_pixels = int(current.mask.sum())
+        initial_loss = loss = current.loss_on(current.mask, current.valid)
+        # IRLS: Huber thresholds per residual channel (w_color (C - C_gt) x 3, w_depth (D - D_gt)).
         channel_deltas = torch.tensor(
             [config.color_weight * config.lm_huber_color] * 3 + [config.depth_weight * config.lm_huber_depth],
-            dtype=torch.float64,
-            device=r0.device,
-        ).clamp(min=1e-12)
+            dtype=torch.float64, device=current.residuals.device,
+        ).clamp(min=1e-12)  # fmt: skip
         damping = config.lm_damping
-        while iterations < config.lm_iterations and int(mask.sum()) >= 6:
+        while iterations < config.lm_iterations and int(current.mask.sum()) >= 6:
             iterations += 1
-            r_vec = stacked(r0, o0, mask, valid)
-            huber_deltas = torch.cat([
-                channel_deltas.repeat_interleave(int(mask.sum())),
-                (config.odometry_weight * channel_deltas).repeat_interleave(int(valid.sum())),
-            ]).clamp(min=1e-12)  # fmt: skip
-            jacobian = r_vec.new_empty(6, r_vec.numel())
-            for k in range(6):
-                step = torch.zeros(6, dtype=torch.float64)
-                step[k] = config.lm_fd_step
-                r_k, _, o_k, _ = residuals(se3_exp(step) @ pose)
-                jacobian[k] = (stacked(r_k, o_k, mask, valid) - r_vec) / config.lm_fd_step
-            renders += 6
-            weights = 1.0 / torch.maximum(r_vec.abs(), huber_deltas)
-            hessian = (jacobian * weights) @ jacobian.T
-            gradient = (jacobian * weights) @ r_vec
+            if analytic and current.jacobian is None:  # accepted on a retry, evaluated without it
+                current = evaluate(pose, with_jacobian=True)
+                renders += 1
+            jacobian, r, channel, pixels_per_row = map_rows(current, pose)
+            if not analytic:
+                renders += 6
+            # Normal equations in the residuals' dtype (float32 sums over ~1e5 rows are ample for a step).
+            weights = pixels_per_row / torch.maximum(r.abs(), channel_deltas[channel].to(r.dtype))
+            hessian = ((jacobian * weights) @ jacobian.T).double()
+            gradient = ((jacobian * weights) @ r).double()
+            if odometry is not None:
+                jacobian, r, channel = odometry_rows(current, pose)
+                deltas = (config.odometry_weight * channel_deltas[channel]).clamp(min=1e-12)
+                weights = 1.0 / torch.maximum(r.abs(), deltas)
+                hessian = hessian + (jacobian * weights) @ jacobian.T
+                gradient = gradient + (jacobian * weights) @ r
+            before = current.loss_on(current.mask, current.valid)
             accepted = False
-            for _ in range(LM_MAX_REJECTIONS):
+            for attempt in range(LM_MAX_REJECTIONS):
                 damped = hessian + torch.diag(damping * torch.diagonal(hessian) + 1e-12)
                 delta = -torch.linalg.solve(damped, gradient).cpu()
-                candidate = se3_exp(delta) @ pose
-                r1, mask1, o1, valid1 = residuals(candidate)
+                if float(delta.abs().max()) < config.lm_min_step:
+                    break  # converged: the step would not move the camera measurably
+                candidate_pose = se3_exp(delta) @ pose
+                # The first trial usually succeeds and carries the next Jacobian; retries after a rejection
+                # render without it, and an accepted retry gets it at the next iteration.
+                candidate = evaluate(candidate_pose, with_jacobian=attempt == 0)
                 renders += 1
                 # Compared on the same pixels: a loss summed over a changing mask would reward shrinking it.
-                loss_same_pixels = float(stacked(r1, o1, mask, valid).abs().sum())
-                current = float(r_vec.abs().sum())
-                if not math.isfinite(loss_same_pixels):
+                after = candidate.loss_on(current.mask, current.valid)
+                if not math.isfinite(after):
                     raise FloatingPointError("tracking loss is not finite")
-                if loss_same_pixels < current:
+                if after < before:
                     accepted = True
                     damping = max(damping / 10.0, 1e-9)
                     break
                 damping *= 10.0
             if not accepted:
                 break
-            improvement = (current - loss_same_pixels) / max(current, 1e-12)
-            pose, r0, mask, o0, valid = candidate, r1, mask1, o1, valid1
-            loss = float(stacked(r0, o0, mask, valid).abs().sum())
+            improvement = (before - after) / max(before, 1e-12)
+            pose, current = candidate_pose, candidate
+            loss = current.loss_on(current.mask, current.valid)
             if improvement < config.lm_min_improvement:
                 break
     return pose, loss, initial_loss, iterations, renders, mask_pixels

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -166,3 +167,130 @@ def test_a_finished_run_of_the_same_frames_is_reused_and_another_selection_is_no
     # The moved camera spoils the two steps that touch it (5 cm each) and not the first one.
     assert row["rpe_trans_cm"] == pytest.approx(5.0 * (2 / 3) ** 0.5, abs=1e-4)
     assert (row["s_per_frame_mean"], row["s_per_frame_median"], row["frames"]) == (2.0, 1.5, 4)
+
+
+def test_segments_split_the_selected_frames_and_a_short_tail_joins_the_last_segment():
+    split = seven_scenes.segment_selections
+    assert split(list(range(400)), 100, 1) == ["0:100", "100:200", "200:300", "300:400"]
+    assert split(list(range(10)), 4, 1) == ["0:4", "4:10"]  # a 2-frame tail cannot be aligned alone
+    assert split(list(range(11)), 4, 1) == ["0:4", "4:8", "8:11"]
+    assert split(list(range(10, 30, 2)), 4, 2) == ["10:17:2", "18:29:2"]
+    assert seven_scenes.segment_folder("100:200") == "seg_100_200"
+    assert seven_scenes.segment_folder("10:17:2") == "seg_10_17_2"
+    with pytest.raises(seven_scenes.BenchmarkError, match="at least 3 frames"):
+        split(list(range(10)), 2, 1)
+    with pytest.raises(seven_scenes.BenchmarkError, match="single segment.*N <= 3"):
+        split(list(range(6)), 4, 1)
+
+
+@needs_data
+def test_each_segment_selection_opens_exactly_its_frames():
+    whole = open_sequence(SEVEN_SCENES, frames="5:40:3")
+    selections = seven_scenes.segment_selections(whole.frame_indices, 4, 3)
+    parts = [open_sequence(SEVEN_SCENES, frames=frames).frame_indices for frames in selections]
+    assert [len(part) for part in parts] == [4, 4, 4]
+    assert sum(parts, []) == whole.frame_indices
+
+
+def _row(method: str, ate_cm: float, s_per_frame: float) -> dict:
+    return {"method": method, "ate_rmse_cm": ate_cm, "s_per_frame_mean": s_per_frame}
+
+
+def test_ratios_and_the_comparison_table_of_segments_and_the_whole_selection():
+    ours, theirs = seven_scenes.OURS_METHOD, seven_scenes.OPEN3D_METHOD
+    both = [_row(ours, 3.0, 12.0), _row(theirs, 4.0, 0.25)]
+    assert seven_scenes.ratios(both) == {
+        "ate_rmse_ours_over_open3d": 0.75,
+        "s_per_frame_ours_over_open3d": 48.0,
+    }
+    assert seven_scenes.ratios(both[1:]) == {
+        "ate_rmse_ours_over_open3d": None,
+        "s_per_frame_ours_over_open3d": None,
+    }
+    segment = {"frames": "0:100", "rows": both[1:], "ratios": seven_scenes.ratios(both[1:])}
+    document = {"frames": "0:200", "rows": both, "ratios": seven_scenes.ratios(both), "segments": [segment]}
+    header, _, first, whole = seven_scenes.comparison_table(document).splitlines()
+    assert header.startswith("| frames | ours ATE RMSE (cm) | Open3D ATE RMSE (cm) | ATE ours/Open3D |")
+    assert first == "| 0:100 | - | 4.00 | - | - | 0.250 | - |"
+    assert whole == "| 0:200 (all) | 3.00 | 4.00 | 0.750 | 12.000 | 0.250 | 48.00 |"
+
+
+def test_set_options_become_nested_config_changes():
+    setting = seven_scenes.config_setting
+    assert setting("tracking.lm_iterations=4") == ("tracking.lm_iterations", 4)
+    assert setting("tracking.lm_fd_step=1e-4") == ("tracking.lm_fd_step", 1e-4)
+    assert setting("tracking.method=adam") == ("tracking.method", "adam")
+    assert setting("max_gaussians=null") == ("max_gaussians", None)
+    with pytest.raises(argparse.ArgumentTypeError, match="KEY=VALUE"):
+        setting("tracking.lm_iterations")
+    args = seven_scenes.parse_args(["--set", "tracking.lm_iterations=4", "--set", "seed=3"])
+    changes = seven_scenes.nested_changes(dict(args.set))
+    assert changes == {"tracking": {"lm_iterations": 4}, "seed": 3}
+    config, _ = seven_scenes.our_settings(Path("data"), (320, 240), "0:4", changes)
+    assert (config.tracking.lm_iterations, config.seed, config.semantics.codec) == (4, 3, "none")
+    with pytest.raises(seven_scenes.BenchmarkError, match="one key sets a value inside the other"):
+        seven_scenes.nested_changes({"tracking": {}, "tracking.lm_iterations": 4})
+
+
+@needs_data
+def test_an_unknown_set_key_is_a_user_error_before_any_work(tmp_path, capsys):
+    code = seven_scenes.main(
+        ["--frames", "0:3", "--skip-open3d", "--set", "tracking.nope=1", "--out", str(tmp_path)]
+    )
+    assert code == 2
+    assert "unknown config key 'tracking.nope'" in capsys.readouterr().err
+    assert not (tmp_path / seven_scenes.OURS_DIR).exists()
+
+
+@needs_data
+def test_segments_reuse_their_own_finished_runs_and_are_tabulated(tmp_path, capsys):
+    runs = {"0:6": tmp_path / seven_scenes.OURS_DIR}
+    runs |= {
+        frames: tmp_path / f"seg_{frames.replace(':', '_')}" / seven_scenes.OURS_DIR
+        for frames in ("0:3", "3:6")
+    }
+    for frames, out in runs.items():
+        sequence = open_sequence(SEVEN_SCENES, resolution=(320, 240), frames=frames)
+        moved = sequence.gt_poses().copy()
+        moved[1, :3, 3] += [0.03, 0.0, 0.04]  # the second camera of each run 5 cm off
+        _finished_run(out, frames, moved, sequence.timestamps)
+    code = seven_scenes.main(["--frames", "0:6", "--segments", "3", "--skip-open3d", "--out", str(tmp_path)])
+    assert code == 0
+    document = json.loads((tmp_path / seven_scenes.RESULT_FILE).read_text())
+    assert (document["segment_frames"], document["overrides"], document["frames"]) == (3, {}, "0:6")
+    assert [part["frames"] for part in document["segments"]] == ["0:3", "3:6"]
+    for part, first in zip(document["segments"], (0, 3), strict=True):
+        assert (part["frame_count"], part["frame_indices"]) == (3, [first, first + 2])
+        (row,) = part["rows"]
+        assert row["reused"] is True and row["output"] == str(runs[part["frames"]])
+        assert row["ate_rmse_cm"] > 1.0 and row["s_per_frame_mean"] == pytest.approx(8.0 / 3)
+        assert part["ratios"] == {"ate_rmse_ours_over_open3d": None, "s_per_frame_ours_over_open3d": None}
+    (row,) = document["rows"]
+    assert row["reused"] is True and row["frames"] == 6
+    table = capsys.readouterr().out
+    assert (
+        f"| 0:3 | {document['segments'][0]['rows'][0]['ate_rmse_cm']:.2f} | - | - | 2.667 | - | - |" in table
+    )
+    assert f"| 0:6 (all) | {row['ate_rmse_cm']:.2f} | - | - | 1.333 | - | - |" in table
+
+
+@needs_open3d
+@needs_data
+def test_both_rows_print_the_ratios_ours_over_open3d(tmp_path, capsys):
+    sequence = open_sequence(SEVEN_SCENES, resolution=(320, 240), frames="0:4")
+    moved = sequence.gt_poses().copy()
+    moved[2, :3, 3] += [0.03, 0.0, 0.04]
+    _finished_run(tmp_path / seven_scenes.OURS_DIR, "0:4", moved, sequence.timestamps)
+    code = seven_scenes.main(["--frames", "0:4", "--out", str(tmp_path), "--quiet"])
+    assert code == 0
+    document = json.loads((tmp_path / seven_scenes.RESULT_FILE).read_text())
+    ours, theirs = document["rows"]
+    ratios = document["ratios"]
+    assert ratios["ate_rmse_ours_over_open3d"] == pytest.approx(ours["ate_rmse_cm"] / theirs["ate_rmse_cm"])
+    assert ratios["s_per_frame_ours_over_open3d"] == pytest.approx(2.0 / theirs["s_per_frame_mean"])
+    assert document["segments"] == [] and document["segment_frames"] is None
+    table = capsys.readouterr().out
+    ate_cells = (
+        f"{ours['ate_rmse_cm']:.2f} | {theirs['ate_rmse_cm']:.2f} | {ratios['ate_rmse_ours_over_open3d']:.3f}"
+    )
+    assert f"| 0:4 (all) | {ate_cells} |" in table

@@ -8,9 +8,11 @@ import io
 import pytest
 import torch
 
-from slam.config import SlamConfig
+from slam.config import SlamConfig, override
 from slam.gaussians import PARAM_NAMES, GaussianMap
 from slam.optim import SelectiveAdam, active_rows, dense_adam_state
+from slam.render import Camera
+from slam.system import SlamSystem
 from tests.test_gaussians import RATES, random_params
 
 DIM = 4
@@ -54,7 +56,10 @@ def state_of(gmap: GaussianMap) -> dict[str, tuple[torch.Tensor, ...]]:
 
 
 def test_config_switch_reaches_the_map() -> None:
-    assert SlamConfig().mapping.sparse_adam is True
+    camera = Camera(fx=50.0, fy=50.0, cx=15.5, cy=11.5, width=32, height=24)
+    for sparse in (False, True):
+        config = override(SlamConfig(), {"mapping": {"sparse_adam": sparse}, "semantics": {"codec": "none"}})
+        assert isinstance(SlamSystem(config, camera).map.optimizer, SelectiveAdam) is sparse
     assert isinstance(GaussianMap(DIM, RATES, sparse=True).optimizer, SelectiveAdam)
     assert type(GaussianMap(DIM, RATES).optimizer) is torch.optim.Adam
 

@@ -16,9 +16,12 @@ from slam.tracking import (
     TrackingTarget,
     best_start,
     coarser,
+    loss_mask,
     odometry_residuals,
+    residual_jacobian,
     smoothed,
     track,
+    weighted_residuals,
 )
 
 
@@ -127,7 +130,8 @@ def test_coarser_averages_the_target_and_widens_the_map() -> None:
 
 
 def test_coarse_to_fine_recovers_what_one_level_cannot() -> None:
-    """8 cm and ~3 degrees off: beyond one resolution's basin, within a coarser one's."""
+    """8 cm and ~3 degrees off: beyond one resolution's basin for the finite-difference Jacobian, within a
+    coarser one's."""
     camera = Camera(fx=100.0, fy=100.0, cx=63.5, cy=47.5, width=128, height=96)
     frozen = textured_box_map(camera)
     true_w2c = torch.eye(4, dtype=torch.float64)
@@ -135,11 +139,52 @@ def test_coarse_to_fine_recovers_what_one_level_cannot() -> None:
     start = se3_exp(torch.tensor([0.06, -0.04, 0.03, 0.03, -0.04, 0.02], dtype=torch.float64)) @ true_w2c
     errors = {}
     for levels in (0, 2):
-        config = TrackingConfig(method="lm", lm_iterations=8, coarse_levels=levels)
+        config = TrackingConfig(method="lm", jacobian="fd", lm_iterations=8, coarse_levels=levels)
         result = track(frozen, target, camera, start, config, backend="auto")
         errors[levels] = pose_distance(invert_pose(result.world_to_camera), invert_pose(true_w2c))[0]
         assert result.initial_loss > result.loss
     assert errors[2] < 0.005 and errors[2] < 0.5 * errors[0], errors
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_analytic_jacobian_recovers_a_large_offset_in_one_pass_per_iteration(stride: int) -> None:
+    """The same 8 cm / 3 degree offset at one level: the exact Jacobian has no finite-difference step to
+    blur it, and each LM iteration costs a single (Jacobian-carrying) render."""
+    camera = Camera(fx=100.0, fy=100.0, cx=63.5, cy=47.5, width=128, height=96)
+    frozen = textured_box_map(camera)
+    true_w2c = torch.eye(4, dtype=torch.float64)
+    target = rendered_target(frozen, camera, true_w2c)
+    start = se3_exp(torch.tensor([0.06, -0.04, 0.03, 0.03, -0.04, 0.02], dtype=torch.float64)) @ true_w2c
+    config = TrackingConfig(method="lm", lm_iterations=12, jacobian_stride=stride)
+    result = track(frozen, target, camera, start, config, backend="auto")
+    metres, radians = pose_distance(invert_pose(result.world_to_camera), invert_pose(true_w2c))
+    assert metres < 0.002 and radians < math.radians(0.1), (metres, math.degrees(radians))
+    assert result.renders <= 1 + result.iterations + 4  # one per trial step (4 rejections at most once)
+
+
+def test_analytic_and_finite_difference_jacobians_agree_on_the_residuals() -> None:
+    """residual_jacobian (forward mode through the render) against central differences of
+    weighted_residuals at a pose, float64, on the pixels of the tracking mask."""
+    camera = Camera(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+    frozen = textured_box_map(camera)
+    frozen = FrozenMap(*(t.double() for t in (frozen.means, frozen.radii, frozen.opacities, frozen.colors)))
+    target = rendered_target(frozen, camera, torch.eye(4, dtype=torch.float64))
+    pose = se3_exp(torch.tensor([0.01, -0.005, 0.004, 0.004, -0.006, 0.003], dtype=torch.float64))
+    config = TrackingConfig()
+    image, alpha, *render_jacobian = frozen.render_jacobian(pose, camera, backend="auto")
+    jacobian = residual_jacobian(image, alpha, *render_jacobian, 1, config)  # [H, W, 4, 6]
+    mask = loss_mask(alpha, target, config)
+    step = 1e-6
+    for k in range(6):
+        xi = torch.zeros(6, dtype=torch.float64)
+        xi[k] = step
+        plus = weighted_residuals(*frozen.render(se3_exp(xi) @ pose, camera, "auto"), target, config)
+        minus = weighted_residuals(*frozen.render(se3_exp(-xi) @ pose, camera, "auto"), target, config)
+        central = ((plus - minus) / (2 * step))[:, mask].T  # [M, 4]
+        # A few pixels sit where a Gaussian crosses the 1/255 threshold or the early termination within
+        # the difference step (the render is not smooth there); everywhere else the two agree.
+        close = (jacobian[..., k][mask] - central).abs() <= 1e-5 + 1e-4 * central.abs()
+        assert float(close.double().mean()) > 0.99, (k, float(close.double().mean()))
 
 
 def test_best_start_takes_the_candidate_that_explains_the_frame_better() -> None:

@@ -4,7 +4,7 @@
 backend ("auto", "torch", "cpu", "gsplat"; see `slam.render.backends`).
 """
 
-from slam.render.api import RenderOutput, rasterize, rasterize_jacobian, render
+from slam.render.api import RenderOutput, check_gaussians, rasterize, rasterize_jacobian, render
 from slam.render.backends import (
     BACKENDS,
     BackendUnavailableError,
@@ -20,6 +20,7 @@ __all__ = [
     "Camera",
     "RenderOutput",
     "available_backends",
+    "check_gaussians",
     "get_rasterizer",
     "rasterize",
     "rasterize_jacobian",

@@ -53,7 +53,9 @@ def render(
     _check_radii_of_logs(log_radii, radii)
     means_cam = means @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
     values = torch.cat([colors, means_cam[:, 2:3], features], dim=1)  # [N, 4 + C]
-    image, alpha = rasterize(means_cam, radii, torch.sigmoid(opacity_logits), values, camera, backend=backend)
+    image, alpha = rasterize(
+        means_cam, radii, torch.sigmoid(opacity_logits), values, camera, backend=backend, validate=False
+    )  # the camera-frame inputs derive from the checked ones
     return RenderOutput(color=image[:3], depth=image[3:4], silhouette=alpha[None], features=image[4:])
 
 
@@ -65,16 +67,14 @@ def rasterize(
     camera: Camera,
     *,
     backend: str = "auto",
+    validate: bool = True,
 ) -> tuple[Tensor, Tensor]:  # ([K, H, W] composited values, [H, W] accumulated alpha)
-    """Composite arbitrary per-Gaussian values with the chosen backend (checked inputs)."""
+    """Composite arbitrary per-Gaussian values with the chosen backend. `validate=False` skips the input
+    checks of `check_gaussians`, for callers that checked the same Gaussians once (tracking's renders)."""
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be a slam.render.Camera, got {type(camera).__name__}")
-    n = _check_tensor("means_cam", means_cam, means_cam, (None, 3))
-    _check_tensor("radii", radii, means_cam, (n,))
-    _check_tensor("opacities", opacities, means_cam, (n,))
-    _check_tensor("values", values, means_cam, (n, None))
-    _check_range("radii", radii, low=0.0, low_inclusive=False)
-    _check_range("opacities", opacities, low=0.0, high=1.0)
+    if validate:
+        check_gaussians(means_cam, radii, opacities, values)
     rasterizer = get_rasterizer(backend, means_cam.device)
     return rasterizer(means_cam, radii, opacities, values, *camera.raster_args())
 
@@ -90,6 +90,7 @@ def rasterize_jacobian(
     *,
     stride: int = 1,
     backend: str = "auto",
+    validate: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # image [K,H,W], alpha [H,W], [H',W',K,T], [H',W',T]
     """`rasterize` and its Jacobians w.r.t. T parameters that move the means (and values) in one
     forward-mode pass (no autograd graph), pixel-major: [i, j, k, t] is d image[k, i s, j s] / d param t on
@@ -98,17 +99,12 @@ def rasterize_jacobian(
     `slam.render.torch_backend`."""
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be a slam.render.Camera, got {type(camera).__name__}")
-    n = _check_tensor("means_cam", means_cam, means_cam, (None, 3))
-    _check_tensor("radii", radii, means_cam, (n,))
-    _check_tensor("opacities", opacities, means_cam, (n,))
-    _check_tensor("values", values, means_cam, (n, None))
-    k = int(values.shape[1])
-    _check_tensor("means_jacobian", means_jacobian, means_cam, (n, 3, None))
-    tangents = int(means_jacobian.shape[2])
-    if values_jacobian is not None:
-        _check_tensor("values_jacobian", values_jacobian, means_cam, (n, k, tangents))
-    _check_range("radii", radii, low=0.0, low_inclusive=False)
-    _check_range("opacities", opacities, low=0.0, high=1.0)
+    if validate:
+        n = check_gaussians(means_cam, radii, opacities, values)
+        _check_tensor("means_jacobian", means_jacobian, means_cam, (n, 3, None))
+        if values_jacobian is not None:
+            shape = (n, int(values.shape[1]), int(means_jacobian.shape[2]))
+            _check_tensor("values_jacobian", values_jacobian, means_cam, shape)
     if stride not in TANGENT_STRIDES:
         raise ValueError(f"stride must be one of {', '.join(map(str, TANGENT_STRIDES))}, got {stride!r}")
     values_jacobian = None if values_jacobian is None else values_jacobian.detach()
@@ -123,6 +119,18 @@ def rasterize_jacobian(
     from slam.render.torch_backend import rasterize_torch_jacobian
 
     return rasterize_torch_jacobian(*args)
+
+
+def check_gaussians(means_cam: Tensor, radii: Tensor, opacities: Tensor, values: Tensor) -> int:
+    """Shapes, dtypes, devices, finite values and ranges of camera-frame Gaussians; returns N. Raises
+    ValueError / TypeError naming the tensor and the first bad index."""
+    n = _check_tensor("means_cam", means_cam, means_cam, (None, 3))
+    _check_tensor("radii", radii, means_cam, (n,))
+    _check_tensor("opacities", opacities, means_cam, (n,))
+    _check_tensor("values", values, means_cam, (n, None))
+    _check_range("radii", radii, low=0.0, low_inclusive=False)
+    _check_range("opacities", opacities, low=0.0, high=1.0)
+    return n
 
 
 def _check_tensor(
