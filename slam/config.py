@@ -43,9 +43,8 @@ class TrackingConfig:
     """Pose-only optimisation per frame against the frozen map (paper III-D "Tracking")."""
 
     method: Literal["lm", "adam"] = "lm"
-    """"lm": Levenberg-Marquardt on the 6-DoF twist with a finite-difference image Jacobian (6 forward-only
-    renders per iteration, no backward pass); "adam": SplaTAM's gradient descent. LM is the default because
-    it reached the same accuracy with far fewer render passes here (see the module docs of slam.tracking)."""
+    """"lm": Levenberg-Marquardt on the 6-DoF twist (see `jacobian`); "adam": SplaTAM's gradient descent.
+    LM is the default: it reaches the same accuracy with far fewer render passes (docs/results.md)."""
     adam_iterations: int = 40
     """Adam steps per frame (SplaTAM: 40 on Replica, 200 on TUM)."""
     rotation_lr: float = 4e-4
@@ -65,9 +64,8 @@ class TrackingConfig:
     """Analytic Jacobian: only every `jacobian_stride`-th pixel of every `jacobian_stride`-th row enters the
     normal equations (1, 2, 4, 8 or 16); the step is still accepted on the loss over all pixels."""
     lm_fd_step: float = 1e-3
-    """Finite-difference step of the twist for the Jacobian (radians and metres). The 7scenes preset uses
-    1e-4: on Kinect frames a small rotation and a translation change the image almost alike, and the 1e-3
-    step's Jacobian confused the two (7-Scenes redkitchen 0-399: ATE 3.69 -> 3.43 cm)."""
+    """`jacobian: fd`: the finite-difference step of the twist (radians and metres). On Kinect frames a
+    small rotation and a translation change the image almost alike; steps above ~1e-4 blur the two."""
     lm_min_improvement: float = 1e-4
     """LM stops when an accepted step lowers the loss by less than this fraction."""
     lm_min_step: float = 1e-5
@@ -394,6 +392,20 @@ class SlamConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SlamConfig:
         return from_dict(cls, data)
+
+
+SPEEDS: dict[str, dict[str, Any]] = {
+    "fast": {
+        "keyframes": {"every": 5}, "tracking": {"jacobian_stride": 2}, "mapping": {"final_iterations": 100}
+    },
+    "balanced": {},
+    "accurate": {
+        "mapping": {"frames": "all", "final_iterations": 1000}, "tracking": {"jacobian_stride": 1}
+    },
+}  # fmt: skip
+"""`slam run --speed`: changes on top of the preset. "fast" maps every 5th frame, subsamples the tracking
+Jacobian and refines briefly; "balanced" is the preset; "accurate" maps every frame (SplaTAM's schedule) with
+the full Jacobian and a longer refinement. Their measured costs and accuracy: docs/results.md."""
 
 
 Config = TypeVar("Config")

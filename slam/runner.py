@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
-import math
+import os
 import signal
 import statistics
 import threading
@@ -35,6 +35,7 @@ from slam.data import Sequence, open_sequence, parse_frames, parse_resolution
 from slam.evaluation import evaluate
 from slam.export.ply import write_ply
 from slam.metrics.trajectory import write_tum
+from slam.pipeline import FramePipeline
 from slam.priors import open_depth_prior
 from slam.resources import configs_dir, preset_names
 from slam.semantics import SemanticCodec, build_codec
@@ -59,6 +60,7 @@ SYNTHETIC_PRESET = "synthetic"
 PRESET_BY_FORMAT = {"replica": "replica", "tum": "tum", "scannet": "scannet", "7scenes": "7scenes"}
 RUN_KEYS = (
     "data", "format", "resolution", "frames", "tree", "synthetic_frames", "checkpoint_every", "eval_every",
+    "concurrent",
 )  # fmt: skip
 # Settings that may change between a run and its resume: they do not change the computed result.
 MACHINE_KEYS = ("backend", "device")
@@ -88,8 +90,13 @@ class RunSettings:
     checkpoint_every: int = 10
     eval_every: int = 1
     """Evaluate the final map at every k-th processed frame."""
+    concurrent: bool | None = None
+    """Track each frame on a second core while the previous one is mapped (slam.pipeline); None: when the
+    machine has two or more cores. Reproducible, but not equal to the sequential result."""
 
     def __post_init__(self) -> None:
+        if self.concurrent is not None and not isinstance(self.concurrent, bool):
+            raise ConfigError(f"run.concurrent must be true, false or null, got {self.concurrent!r}")
         for name in ("synthetic_frames", "checkpoint_every", "eval_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -115,6 +122,12 @@ class RunSettings:
         values.update({key: value for key, value in changes.items() if value is not None})
         return cls(**values)
 
+    def resolved(self) -> RunSettings:
+        """`concurrent` decided for this machine."""
+        if self.concurrent is not None:
+            return self
+        return replace(self, concurrent=(os.cpu_count() or 1) >= 2)
+
     def to_section(self) -> dict[str, Any]:
         """The YAML-safe `run:` section."""
         section = asdict(self)
@@ -136,6 +149,7 @@ class RunTiming:
     refine_seconds: float = 0.0  # the final refinement (slam.system.SlamSystem.refine)
     refine_iterations: int = 0
     sections: dict[str, float] = field(default_factory=dict)  # seconds by slam.timing.SECTIONS
+    loop_seconds: float = 0.0  # wall time of the frame loop (below the sum of frames when concurrent)
 
     def add(self, result: FrameResult) -> None:
         self.frame_seconds.append(result.seconds)
@@ -157,9 +171,10 @@ class RunTiming:
             "tracking_iters_per_frame": self.tracking_iterations / frames if frames else None,
             "mapping_iters_per_frame": self.mapping_iterations / frames if frames else None,
             "s_per_frame": statistics.median(self.frame_seconds) if self.frame_seconds else None,
+            "wall_s_per_frame": self.loop_seconds / frames if frames else None,
             "refine_iterations": self.refine_iterations,
             "refine_s": self.refine_seconds,
-            "wall_s": math.fsum(self.frame_seconds) + self.refine_seconds,
+            "wall_s": self.loop_seconds + self.refine_seconds,
             "time_s": add_sections(self.sections, {"refine": self.refine_seconds}),
         }
 
@@ -223,6 +238,7 @@ def execute_run(
     Raises RunError (or another TreegenError from the data, tree or SLAM system) for user errors; on a
     failed frame the last good checkpoint stays in place.
     """
+    settings = settings.resolved()
     out.mkdir(parents=True, exist_ok=True)
     checkpoint_path = out / CHECKPOINT
     state = _read_checkpoint(checkpoint_path) if resume and checkpoint_path.exists() else None
@@ -311,6 +327,9 @@ def _check_resumable(state: dict, config: SlamConfig, settings: RunSettings, seq
         for name in ("tree", "codec")
         if saved[name] != wanted[name]
     ]
+    was_concurrent = state.get("run", {}).get("concurrent", False)
+    if was_concurrent != settings.concurrent:
+        problems.append(f"run.concurrent: checkpoint {was_concurrent!r}, this run {settings.concurrent!r}")
     problems += [
         f"config {key}: checkpoint {old!r}, this run {new!r}"
         for key, old, new in _config_differences(state["config"], config.to_dict())
@@ -362,33 +381,43 @@ def _process_frames(
         total=len(sequence),
     )  # fmt: skip
     io = Stopwatch()
-    with _DeferredInterrupt() as interrupt:
-        for i in bar:
-            try:
-                with io.timed():
-                    frame = sequence.frame(i)
-                result = system.process(frame)
-            except TreegenError as exc:
-                bar.close()
-                raise RunError(
-                    f"{exc}\nstopped at frame {sequence.frame_indices[i]} (position {i} of the selection); "
-                    f"{_last_checkpoint_note(out)}"
-                ) from None
-            timing.add(result)
-            bar.set_postfix_str(progress_text(result))
-            done = system.frames_processed
-            if interrupt.requested or done % settings.checkpoint_every == 0 or done == len(sequence):
-                with io.timed():
-                    save_checkpoint(out, system, settings, timing)
-                timing.sections = add_sections(timing.sections, {"io": io.seconds})
-                io = Stopwatch()
-            if interrupt.requested:
-                bar.close()
-                print(
-                    f"interrupted after frame {result.index}: checkpoint with {done} of {len(sequence)} "
-                    f"frames saved to {out / CHECKPOINT}; continue with --resume"
-                )
-                return False
+    pipeline = FramePipeline(system, bool(settings.concurrent))
+    loop_started = time.perf_counter()
+    try:
+        with _DeferredInterrupt() as interrupt:
+            for i in bar:
+                at_boundary = (i + 1) % settings.checkpoint_every == 0 or i + 1 == len(sequence)
+                try:
+                    with io.timed():
+                        frame = sequence.frame(i)
+                    results = pipeline.push(frame)
+                    if at_boundary or interrupt.requested:
+                        results += pipeline.flush()
+                except TreegenError as exc:
+                    bar.close()
+                    raise RunError(
+                        f"{exc}\nstopped at frame {sequence.frame_indices[i]} (position {i} of the "
+                        f"selection); {_last_checkpoint_note(out)}"
+                    ) from None
+                for result in results:
+                    timing.add(result)
+                    bar.set_postfix_str(progress_text(result))
+                done = system.frames_processed
+                if interrupt.requested or at_boundary:
+                    timing.loop_seconds += time.perf_counter() - loop_started
+                    with io.timed():
+                        save_checkpoint(out, system, settings, timing)
+                    timing.sections = add_sections(timing.sections, {"io": io.seconds})
+                    io, loop_started = Stopwatch(), time.perf_counter()
+                if interrupt.requested:
+                    bar.close()
+                    print(
+                        f"interrupted after frame {frame.index}: checkpoint with {done} of {len(sequence)} "
+                        f"frames saved to {out / CHECKPOINT}; continue with --resume"
+                    )
+                    return False
+    finally:
+        pipeline.close()
     bar.close()
     return True
 
@@ -539,6 +568,7 @@ SUMMARY_KEYS = (
     ("tracking_ms_per_iter", "tracking ms/iter", "{:.1f}"),
     ("mapping_ms_per_iter", "mapping ms/iter", "{:.1f}"),
     ("s_per_frame", "s/frame (median)", "{:.2f}"),
+    ("wall_s_per_frame", "s/frame (wall, mean)", "{:.2f}"),
     ("refine_s", "final refinement (s)", "{:.1f}"),
     ("wall_s", "SLAM wall time (s)", "{:.1f}"),
 )

@@ -82,6 +82,17 @@ class FrameResult:
         return 1000.0 * self.mapping.seconds / self.mapping.iterations
 
 
+@dataclass(frozen=True)
+class PendingFrame:
+    """A tracked frame whose densification and mapping are still to come (`SlamSystem.finish_frame`)."""
+
+    position: int  # its place in the trajectory (0: the first frame)
+    view: Keyframe  # at the tracked pose
+    tracking: TrackingResult | None  # None on the first frame
+    seconds: float  # wall time of tracking
+    previous_reference: OdometryReference | None  # restored if the frame fails
+
+
 @dataclass
 class _FrameClocks:
     """The parts of a frame that no stage result times itself."""
@@ -226,9 +237,15 @@ class SlamSystem:
         )
 
     def process(self, frame: Frame) -> FrameResult:
-        """Track (and map) one frame. On a divergence (SlamError, MappingDivergedError) the frame is not
-        recorded and the map keeps its last finite parameters; save a checkpoint before processing to be
-        able to return to a frame boundary."""
+        """Track and map one frame (`finish_frame(track_frame(frame))`). On a divergence (SlamError,
+        MappingDivergedError) the frame is not recorded and the map keeps its last finite parameters; save a
+        checkpoint before processing to be able to return to a frame boundary."""
+        return self.finish_frame(self.track_frame(frame))
+
+    def track_frame(self, frame: Frame, snapshot: FrozenMap | None = None) -> PendingFrame:
+        """The first half of `process`: the frame's pose, tracked against `snapshot` (default: the map as
+        it is now), recorded in the trajectory. It reads the map only through the snapshot (RGB-D), so it
+        may run while `finish_frame` maps the previous frame (slam.pipeline)."""
         started = time.perf_counter()
         view = self._prepare(frame)
         first = self.frames_processed == 0
@@ -241,18 +258,45 @@ class SlamSystem:
             initial = self._predicted_pose()
             if self.mono:
                 self._set_monocular_depth(view, initial, final=False)
-            tracking = self._track(view, initial)
+            tracking = self._track(view, initial, snapshot)
             w2c = tracking.world_to_camera
         view.world_to_camera = w2c
         if self.mono and not first:
             self._set_monocular_depth(view, w2c, final=True)
+        previous_reference = self.odometry_reference
+        if self.config.tracking.odometry_weight > 0.0 and not self.mono:
+            self.odometry_reference = OdometryReference.from_view(
+                view.color, view.depth, w2c, self.camera, self.config.tracking.odometry_smoothing
+            )
+        position = self.frames_processed
+        self.history.frame_indices.append(int(frame.index))
+        self.history.timestamps.append(float(frame.timestamp))
+        self.history.world_to_camera.append(w2c.cpu())
+        return PendingFrame(position, view, tracking, time.perf_counter() - started, previous_reference)
+
+    def finish_frame(self, pending: PendingFrame) -> FrameResult:
+        """The second half of `process`: densification, the keyframe decision and the mapping round of a
+        tracked frame. On an error the frame leaves the trajectory again (it must be the last one)."""
+        started = time.perf_counter()
+        try:
+            return self._finish(pending, started)
+        except Exception:
+            if self.frames_processed == pending.position + 1:
+                history = self.history
+                for entries in (history.frame_indices, history.timestamps, history.world_to_camera):
+                    del entries[pending.position]
+                self.odometry_reference = pending.previous_reference
+            raise
+
+    def _finish(self, pending: PendingFrame, started: float) -> FrameResult:
+        view, tracking, first = pending.view, pending.tracking, pending.position == 0
         if first:
             self.scene_radius = float(view.depth.max()) / SCENE_RADIUS_DEPTH_RATIO
         clocks = _FrameClocks()
         with clocks.densify_prune.timed():
             missing = missing_pixels(self.map, view, self.camera, self.config.densify, self.backend)
         with clocks.keyframe_selection.timed():
-            is_keyframe = first or self._wants_keyframe(missing, view)
+            is_keyframe = first or self._wants_keyframe(missing, view, pending.position)
         with clocks.densify_prune.timed():
             added = densify(
                 self.map, view, self.camera, self.config.densify, self._embedding_image(view), missing
@@ -264,19 +308,12 @@ class SlamSystem:
             pruned += more_pruned
         if is_keyframe:
             self.keyframes.append(view)
-        w2c = view.world_to_camera  # bundle adjustment may have moved it
-        if self.config.tracking.odometry_weight > 0.0 and not self.mono:
-            self.odometry_reference = OdometryReference.from_view(
-                view.color, view.depth, w2c, self.camera, self.config.tracking.odometry_smoothing
-            )
-        self.history.frame_indices.append(int(frame.index))
-        self.history.timestamps.append(float(frame.timestamp))
-        self.history.world_to_camera.append(w2c.cpu())
-        seconds = time.perf_counter() - started
+        self.history.world_to_camera[pending.position] = view.world_to_camera.cpu()  # bundle adjustment
+        seconds = pending.seconds + time.perf_counter() - started
         return FrameResult(
-            index=int(frame.index), camera_to_world=invert_pose(w2c).numpy(), tracking=tracking,
-            mapping=mapping, added=added, pruned=pruned, gaussians=len(self.map), seconds=seconds,
-            keyframe=is_keyframe, sections=clocks.sections(tracking, mapping, seconds),
+            index=view.frame_index, camera_to_world=invert_pose(view.world_to_camera).numpy(),
+            tracking=tracking, mapping=mapping, added=added, pruned=pruned, gaussians=len(self.map),
+            seconds=seconds, keyframe=is_keyframe, sections=clocks.sections(tracking, mapping, seconds),
         )  # fmt: skip
 
     def _predicted_pose(self) -> Tensor:  # [4, 4] world-to-camera of the constant-velocity model
@@ -284,13 +321,14 @@ class SlamSystem:
         before = invert_pose(self.history.world_to_camera[-2]) if self.frames_processed >= 2 else None
         return invert_pose(constant_velocity(previous, before))
 
-    def _track(self, view: Keyframe, initial: Tensor) -> TrackingResult:
+    def _track(self, view: Keyframe, initial: Tensor, snapshot: FrozenMap | None) -> TrackingResult:
         target = TrackingTarget(view.color, view.depth)
         config = self.config.tracking
         if not view.depth_supervised:
             config = replace(config, depth_weight=0.0)
         started = time.perf_counter()
-        frozen = FrozenMap.from_params(self.map.params)
+        frozen = FrozenMap.from_params(self.map.params) if snapshot is None else snapshot
+        rendering = frozen.clock.seconds
         start = initial
         if config.zero_velocity_fallback:
             candidates = [initial, self.history.world_to_camera[-1]]
@@ -300,7 +338,8 @@ class SlamSystem:
         except FloatingPointError as exc:
             raise SlamError(f"tracking diverged at frame {view.frame_index}: {exc}") from None
         # The start-pose choice counts as tracking: its renders and the rest.
-        result = replace(result, seconds=time.perf_counter() - started, render_seconds=frozen.clock.seconds)
+        rendering = frozen.clock.seconds - rendering
+        result = replace(result, seconds=time.perf_counter() - started, render_seconds=rendering)
         if result.mask_pixels == 0:
             log.warning(
                 "frame %d: the map covers none of the frame's valid-depth pixels; "
@@ -309,11 +348,12 @@ class SlamSystem:
             )
         return result
 
-    def _wants_keyframe(self, missing: Tensor, view: Keyframe) -> bool:
-        """`keyframes.every` frames since the last keyframe, or new geometry in view (KeyframeConfig)."""
-        positions = self.history.frame_indices
-        last = len(positions) - 1 - positions[::-1].index(self.keyframes[-1].frame_index)
-        if self.frames_processed - last >= self.config.keyframes.every:
+    def _wants_keyframe(self, missing: Tensor, view: Keyframe, position: int) -> bool:
+        """`keyframes.every` frames since the last keyframe, or new geometry in view (KeyframeConfig);
+        `position` is the view's place in the trajectory."""
+        indices = self.history.frame_indices
+        last = len(indices) - 1 - indices[::-1].index(self.keyframes[-1].frame_index)
+        if position - last >= self.config.keyframes.every:
             return True
         valid = int((view.depth[0] > 0).sum())
         return valid > 0 and int(missing.sum()) > self.config.keyframes.new_geometry * valid

@@ -11,24 +11,21 @@ Two optimisers:
 - "adam" (SplaTAM): `adam_iterations` gradient steps on xi (one forward + backward render each); the pose of
   the lowest loss seen is kept.
 - "lm" (default): Levenberg-Marquardt. Each iteration linearises the weighted residual image around the
-  current pose with a forward finite-difference Jacobian (6 forward-only renders, no backward pass), solves
-  the damped normal equations with iteratively reweighted least squares (Huber weights beyond
+  current pose with the render's Jacobian w.r.t. xi, computed in the same pass by forward-mode derivatives
+  (`FrozenMap.render_jacobian`, on every `jacobian_stride`-th pixel; "fd": 6 finite-difference renders),
+  solves the damped normal equations with iteratively reweighted least squares (Huber weights beyond
   `lm_huber_color` / `lm_huber_depth`, a robust approximation of the L1 loss), and accepts a step only if
   it lowers the L1 loss on the pixels of the linearisation's mask (a sum over a changing mask would reward
   pushing pixels out of it); the damping grows on rejection and shrinks on success, so the final pose is
-  the best one found.
-  Measured on tests/test_tracking.py's box scene (64x48, 2 cm / 1 degree off, cpu backend, one thread):
-  LM with 8 iterations (57 forward renders) ends 0.04 cm off; Adam is still 2.1 cm off after SplaTAM's 40
-  steps and needs ~200 (forward + backward each) to reach 0.004 cm. On the synthetic room (160x120, map from
-  one frame, 2-10 cm initial error) LM ended 1.2 cm off in 4-8 iterations (0.6-1.0 s), Adam 1.1-10 cm off
-  after 40 steps (1.6 s): LM is the default.
+  the best one found. A trial render carries the Jacobian for the next iteration; retries after a
+  rejection do not. The odometry term's Jacobian is the DVO one (image gradients times d pixel / d xi).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 import torch.nn.functional as F
@@ -70,12 +67,19 @@ class FrozenMap:
 
     @classmethod
     def from_params(cls, params: dict[str, Tensor]) -> FrozenMap:
+        """The map's current parameters (means and colours share their storage)."""
         return cls(
             means=params["means"].detach(),
             radii=torch.exp(params["log_radii"].detach()),
             opacities=torch.sigmoid(params["opacity_logits"].detach()),
             colors=params["colors"].detach(),
         )
+
+    @classmethod
+    def snapshot(cls, params: dict[str, Tensor]) -> FrozenMap:
+        """A copy of the map's current parameters that later optimiser steps do not change."""
+        frozen = cls.from_params(params)
+        return replace(frozen, means=frozen.means.clone(), colors=frozen.colors.clone())
 
     def render(self, world_to_camera: Tensor, camera: Camera, backend: str) -> tuple[Tensor, Tensor]:
         """([4, H, W] colour + depth, [H, W] silhouette); differentiable w.r.t. the pose only."""

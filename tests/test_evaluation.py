@@ -241,7 +241,12 @@ def test_eval_recomputes_the_runs_metrics(run_dir: Path, capsys: pytest.CaptureF
     again = json.loads((run_dir / "again.json").read_text())
     assert set(again) == set(written)
     for key, value in written.items():
-        if isinstance(value, float):
+        if key == "time_s":  # the run's sections, and this evaluation's own time
+            assert set(again[key]) == set(value) and again[key]["evaluation"] > 0
+            assert {k: v for k, v in again[key].items() if k != "evaluation"} == {
+                k: v for k, v in value.items() if k != "evaluation"
+            }
+        elif isinstance(value, float):
             assert again[key] == pytest.approx(value, rel=1e-6), key
         else:
             assert again[key] == value, key

@@ -37,6 +37,7 @@ mapping:
   final_iterations: 10
 run:
   checkpoint_every: 2
+  concurrent: false
 """
 METRIC_KEYS = {
     "frames", "resolution", "codec", "tree", "ate_rmse_cm", "ate_mean_cm", "ate_splatam_cm",

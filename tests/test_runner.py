@@ -112,12 +112,17 @@ def test_presets_never_upsample() -> None:
 
 
 def test_timing_summary_uses_totals_and_the_median() -> None:
-    timing = RunTiming(frame_seconds=[1.0, 5.0, 2.0], tracking_seconds=0.3, tracking_iterations=3)
+    timing = RunTiming(
+        frame_seconds=[1.0, 5.0, 2.0], tracking_seconds=0.3, tracking_iterations=3, loop_seconds=6.0,
+        refine_seconds=1.5, sections={"tracking_render": 0.2, "io": 0.5},
+    )  # fmt: skip
     summary = timing.summary()
     assert summary["tracking_ms_per_iter"] == pytest.approx(100.0)
     assert summary["mapping_ms_per_iter"] is None
     assert summary["s_per_frame"] == 2.0
-    assert summary["wall_s"] == pytest.approx(8.0)
+    assert summary["wall_s_per_frame"] == pytest.approx(2.0)  # concurrent frames overlap: below the sum
+    assert summary["wall_s"] == pytest.approx(7.5)
+    assert summary["time_s"] == {"tracking_render": 0.2, "io": 0.5, "refine": 1.5}
 
 
 def test_summary_table_prints_na_for_missing_metrics() -> None:

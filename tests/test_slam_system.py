@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -65,11 +66,14 @@ def color_error(system: SlamSystem, frame: Frame, i: int) -> float:
     return float((out.color - frame.color).abs().mean())
 
 
-def test_short_run_tracks_and_maps(frames: list[Frame]) -> None:
+def back_projection_error(frame: Frame) -> float:
+    """Colour error of the frame's own back-projection (a one-frame map without optimisation)."""
     untrained = make_system(changes={"mapping": {"first_frame_iterations": 0}})
-    untrained.process(frames[0])
-    initial_error = color_error(untrained, frames[0], 0)
+    untrained.process(replace(frame, index=0, timestamp=0.0))
+    return color_error(untrained, frame, 0)
 
+
+def test_short_run_tracks_and_maps(frames: list[Frame]) -> None:
     system = make_system()
     results = [system.process(frame) for frame in frames]
     trajectory = system.trajectory()
@@ -79,9 +83,9 @@ def test_short_run_tracks_and_maps(frames: list[Frame]) -> None:
     # The first pose is the GT pose; later estimates stay near GT even without alignment.
     assert np.allclose(trajectory.poses[0], gt[0])
     assert np.linalg.norm(trajectory.positions - gt[:, :3, 3], axis=1).max() < 0.1
-    # Mapping must improve on the back-projected frame; smaller Gaussians on depth edges already make that
-    # sharp (colour L1 0.027, 0.046 with full radii), and the trained map reached 0.025.
-    assert color_error(system, frames[0], 0) < 0.95 * initial_error
+    # Mapping must improve on back-projecting each frame alone (colour L1 ~0.027 per frame here).
+    trained = sum(color_error(system, frame, i) for i, frame in enumerate(frames))
+    assert trained < 0.95 * sum(back_projection_error(frame) for frame in frames)
     # Semantics: the rendered embedding decodes to the right class on most labelled pixels.
     with torch.no_grad():
         out = system.map.render(system.camera, system.history.world_to_camera[-1], semantics=True)

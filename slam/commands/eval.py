@@ -3,13 +3,15 @@
 The checkpoint (`DIR/checkpoint.pt`, written by `slam.runner`) holds the final map, the estimated poses, the
 resolved config, where the data was read (path, format, resolution, frame selection), the tree and the codec;
 the data is read again from that path. The timing fields of the run are kept from the checkpoint (they
-cannot be measured again). `load_run` is shared with `slam render`.
+cannot be measured again), but for time_s["evaluation"]: this evaluation's own. `load_run` is shared with
+`slam render`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +33,7 @@ from slam.runner import (
 )
 from slam.semantics import SemanticCodec, build_codec
 from slam.system import SlamError, SlamSystem
+from slam.timing import add_sections
 from treegen.atomic import atomic_write_text
 from treegen.model import load_tree
 
@@ -85,10 +88,12 @@ def run(args: argparse.Namespace) -> int:
     state = loaded.state
     every = args.every if args.every is not None else int(state.get("run", {}).get("eval_every", 1))
     sequence = open_recorded_sequence(loaded)
+    started = time.perf_counter()
     metrics = evaluate(
         loaded.system, sequence, loaded.codec, every=every, mode=args.mode,
         backend=loaded.system.config.backend, tree=loaded.tree, timing=RunTiming(**state["timing"]).summary(),
     )  # fmt: skip
+    metrics["time_s"] = add_sections(metrics["time_s"], {"evaluation": time.perf_counter() - started})
     out = args.out if args.out is not None else loaded.directory / METRICS
     atomic_write_text(out, json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     print(format_summary(metrics))

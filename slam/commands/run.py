@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from slam.commands import CommandError
-from slam.config import BACKEND_NAMES, MODES, SlamConfig, override
+from slam.config import BACKEND_NAMES, MODES, SPEEDS, SlamConfig, override
 from slam.data import FORMAT_NAMES, detect_format, open_sequence, parse_resolution
 from slam.runner import (
     CONFIG,
@@ -106,12 +106,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="K",
         help="evaluate the final map at every K-th processed frame (default 1)",
     )
+    parser.add_argument(
+        "--speed",
+        choices=tuple(SPEEDS),
+        default=None,
+        help="fast: map every 5th frame, subsampled tracking Jacobian, short refinement; balanced: the "
+        "preset as it is (default); accurate: map every frame, longer refinement (docs/results.md)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     config, section = _base_config(args)
+    if args.speed is not None:
+        config = override(config, SPEEDS[args.speed])
     config = override(config, _config_changes(args))
     if args.depth_prior is not None and config.mode != "mono":
         raise CommandError("--depth-prior is for monocular runs: add --mode mono (or mode: mono in --config)")

@@ -955,8 +955,11 @@ std::vector<at::Tensor> backward(const at::Tensor& grad_image, const at::Tensor&
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "Tile-based CPU rasteriser for isotropic Gaussians (forward and hand-written backward)";
-  m.def("forward", &forward, "Composite values front to back; returns outputs and the state for backward");
-  m.def("backward", &backward, "Gradients w.r.t. means_cam, radii, opacities and values");
+  // The kernels touch no Python object: they release the GIL, so tracking and mapping threads overlap.
+  const auto no_gil = py::call_guard<py::gil_scoped_release>();
+  m.def("forward", &forward, "Composite values front to back; returns outputs and the state for backward",
+        no_gil);
+  m.def("backward", &backward, "Gradients w.r.t. means_cam, radii, opacities and values", no_gil);
   m.def("forward_tangents", &forward_tangents,
-        "Composite values and their forward-mode tangents along directions of the means and values");
+        "Composite values and their forward-mode tangents along directions of the means and values", no_gil);
 }
