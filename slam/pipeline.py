@@ -2,22 +2,24 @@
 
     pipeline = FramePipeline(system, concurrent=True)
     for frame in frames:
-        for result in pipeline.push(frame):   # results arrive one frame late in concurrent mode
+        for result in pipeline.push(frame):   # concurrent: results arrive up to `lag` frames late
             ...
     results = pipeline.flush()               # before a checkpoint and at the end
 
-Concurrent (as PTAM / ORB-SLAM / MonoGS split them): while this thread densifies and maps frame t-1
-(`SlamSystem.finish_frame`), a worker thread tracks frame t (`SlamSystem.track_frame`) against a snapshot
-of the map taken before that mapping started, i.e. the map after frame t-2. The schedule does not depend on
-thread timing, so concurrent runs are reproducible too, though not equal to sequential ones: tracking sees
-the map one frame later. The frame after the first and every frame after a `flush` are tracked against the
-current map (nothing to overlap with). Each thread runs torch with half the process's threads (at least 1).
-Monocular runs stay sequential: aligning the depth prior reads the live map.
+Concurrent (as PTAM / ORB-SLAM / MonoGS split them): a worker thread tracks the frames in order
+(`SlamSystem.track_frame`) while this thread densifies and maps them (`SlamSystem.finish_frame`), at most
+`lag` frames behind. Frame t is tracked against a snapshot of the map taken when frame t was pushed, which
+is the map after frame t - lag - 1 was mapped; keyframe rounds are long and the other frames short, so a lag
+of a few frames keeps both threads busy. The schedule does not depend on thread timing: concurrent runs are
+reproducible too, though not equal to sequential ones (tracking sees an older map). The first frame, and the
+frames after a `flush`, start from the current map. Each thread runs torch with half the process's threads
+(at least 1). Monocular runs stay sequential: aligning the depth prior reads the live map.
 """
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor, wait
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 
 import torch
 
@@ -25,14 +27,21 @@ from slam.data import Frame
 from slam.system import FrameResult, PendingFrame, SlamSystem
 from slam.tracking import FrozenMap
 
+DEFAULT_LAG = 3
+"""Frames the tracker may run ahead of the mapper: with a keyframe every 3 frames (the default) one keyframe
+round overlaps the tracking of the frames up to the next keyframe."""
+
 
 class FramePipeline:
     """Feeds frames to a SlamSystem, sequentially or with tracking and mapping overlapped."""
 
-    def __init__(self, system: SlamSystem, concurrent: bool) -> None:
+    def __init__(self, system: SlamSystem, concurrent: bool, lag: int = DEFAULT_LAG) -> None:
+        if lag < 1:
+            raise ValueError(f"lag must be >= 1, got {lag}")
         self.system = system
         self.concurrent = concurrent and not system.mono
-        self.pending: PendingFrame | None = None
+        self.lag = lag
+        self.tracked: deque[Future[PendingFrame]] = deque()
         self.executor: ThreadPoolExecutor | None = None
         if self.concurrent:
             threads = max(1, torch.get_num_threads() // 2)
@@ -44,30 +53,29 @@ class FramePipeline:
     def push(self, frame: Frame) -> list[FrameResult]:
         """Process `frame` as far as the mode allows; returns the results completed by this call."""
         system = self.system
-        if not self.concurrent:
-            return [system.process(frame)]
-        if self.pending is None or self.pending.position == 0:
-            done = self.flush()
-            self.pending = system.track_frame(frame)
-            return done
-        snapshot = FrozenMap.snapshot(system.map.params)  # the map after frame t-2
-        tracked = self.executor.submit(system.track_frame, frame, snapshot)
-        previous, self.pending = self.pending, None
-        try:
-            done = [system.finish_frame(previous)]
-        except BaseException:
-            wait([tracked])  # the run stops here: let the tracker end before the error propagates
-            raise
-        self.pending = tracked.result()  # raises the tracker's error if it failed
-        return done
+        if not self.concurrent or system.frames_processed == 0:
+            return [system.process(frame)]  # sequential, or the first frame: tracking needs its map
+        snapshot = FrozenMap.snapshot(system.map.params)
+        self.tracked.append(self.executor.submit(system.track_frame, frame, snapshot))
+        return self._finish(keep=self.lag)
 
     def flush(self) -> list[FrameResult]:
-        """Finish the frame still in flight (concurrent mode), so the system is at a frame boundary."""
-        if self.pending is None:
-            return []
-        pending, self.pending = self.pending, None
-        return [self.system.finish_frame(pending)]
+        """Finish the frames in flight, so the system is at a frame boundary (before a checkpoint)."""
+        return self._finish(keep=0)
+
+    def _finish(self, keep: int) -> list[FrameResult]:
+        done = []
+        try:
+            while len(self.tracked) > keep:
+                done.append(self.system.finish_frame(self.tracked.popleft().result()))
+        except BaseException:
+            for future in self.tracked:  # the run stops: no further frame is tracked
+                future.cancel()
+            wait(self.tracked)
+            self.tracked.clear()
+            raise
+        return done
 
     def close(self) -> None:
         if self.executor is not None:
-            self.executor.shutdown(wait=True)
+            self.executor.shutdown(wait=True, cancel_futures=True)
