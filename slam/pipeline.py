@@ -9,11 +9,10 @@
 Concurrent (as PTAM / ORB-SLAM / MonoGS split them): a worker thread tracks the frames in order
 (`SlamSystem.track_frame`) while this thread densifies and maps them (`SlamSystem.finish_frame`), at most
 `lag` frames behind. Frame t is tracked against a snapshot of the map taken when frame t was pushed, which
-is the map after frame t - lag - 1 was mapped; keyframe rounds are long and the other frames short, so a lag
-of a few frames keeps both threads busy. The schedule does not depend on thread timing: concurrent runs are
-reproducible too, though not equal to sequential ones (tracking sees an older map). The first frame, and the
-frames after a `flush`, start from the current map. Each thread runs torch with half the process's threads
-(at least 1). Monocular runs stay sequential: aligning the depth prior reads the live map.
+is the map after frame t - lag - 1 was mapped. The schedule does not depend on thread timing: concurrent
+runs are reproducible too, though not equal to sequential ones (tracking sees an older map). The first
+frame, and the frames after a `flush`, start from the current map. Each thread runs torch with half the
+process's threads (at least 1). Monocular runs stay sequential: aligning the depth prior reads the live map.
 """
 
 from __future__ import annotations
@@ -27,9 +26,10 @@ from slam.data import Frame
 from slam.system import FrameResult, PendingFrame, SlamSystem
 from slam.tracking import FrozenMap
 
-DEFAULT_LAG = 3
-"""Frames the tracker may run ahead of the mapper: with a keyframe every 3 frames (the default) one keyframe
-round overlaps the tracking of the frames up to the next keyframe."""
+DEFAULT_LAG = 1
+"""Frames the tracker may run ahead of the mapper. A lag of 3 (a keyframe round overlapping the tracking of
+all frames up to the next keyframe) measured no faster than 1 on the synthetic room (docs/results.md): the
+two threads contend for the GIL in torch's Python-level work, and 1 keeps tracking's map the freshest."""
 
 
 class FramePipeline:

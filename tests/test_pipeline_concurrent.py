@@ -13,9 +13,11 @@ from slam.metrics.ate import ate
 from slam.pipeline import FramePipeline
 
 
-def run(views: list[Frame], concurrent: bool, flush_after: int | None = None, system=None):  # noqa: ANN201
+def run(  # noqa: ANN201
+    views: list[Frame], concurrent: bool, flush_after: int | None = None, system=None, lag: int = 1  # noqa: ANN001
+):
     system = system or make_system()
-    pipeline = FramePipeline(system, concurrent)
+    pipeline = FramePipeline(system, concurrent, lag)
     results = []
     try:
         for i, frame in enumerate(views):
@@ -32,9 +34,10 @@ def positions(system) -> np.ndarray:  # noqa: ANN001
     return system.trajectory().positions
 
 
-def test_concurrent_runs_are_reproducible_and_track_like_sequential_ones(frames):  # noqa: F811
-    first, results = run(frames, concurrent=True)
-    second, _ = run(frames, concurrent=True)
+@pytest.mark.parametrize("lag", [1, 3])
+def test_concurrent_runs_are_reproducible_and_track_like_sequential_ones(frames, lag):  # noqa: F811
+    first, results = run(frames, concurrent=True, lag=lag)
+    second, _ = run(frames, concurrent=True, lag=lag)
     sequential, _ = run(frames, concurrent=False)
     assert [r.index for r in results] == [f.index for f in frames]  # every frame, in order, once
     np.testing.assert_array_equal(positions(first), positions(second))
