@@ -43,8 +43,9 @@ class FramePipeline:
         self.lag = lag
         self.tracked: deque[Future[PendingFrame]] = deque()
         self.executor: ThreadPoolExecutor | None = None
+        self.threads_before = torch.get_num_threads()
         if self.concurrent:
-            threads = max(1, torch.get_num_threads() // 2)
+            threads = max(1, self.threads_before // 2)
             torch.set_num_threads(threads)  # this thread maps, the worker tracks
             self.executor = ThreadPoolExecutor(
                 1, thread_name_prefix="tracker", initializer=torch.set_num_threads, initargs=(threads,)
@@ -77,5 +78,7 @@ class FramePipeline:
         return done
 
     def close(self) -> None:
+        """Stop the worker and give this thread its torch thread count back."""
         if self.executor is not None:
             self.executor.shutdown(wait=True, cancel_futures=True)
+            torch.set_num_threads(self.threads_before)
