@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from slam.config import ConfigError, SlamConfig
+from slam.config import SPEEDS, ConfigError, SlamConfig, override
 from slam.data import DatasetError
 from slam.resources import configs_dir, preset_names
 from slam.runner import (
@@ -129,3 +129,13 @@ def test_summary_table_prints_na_for_missing_metrics() -> None:
     table = format_summary({"frames": 3, "miou": None, "psnr": 31.234})
     assert "leaf mIoU (%)" in table and "n/a" in table
     assert "31.23" in table
+
+
+def test_speed_presets_trade_mapping_work_for_accuracy() -> None:
+    base = load_run_config(resolve_preset("synthetic"))[0]
+    speeds = {name: override(base, changes) for name, changes in SPEEDS.items()}
+    assert speeds["balanced"] == base
+    assert speeds["fast"].keyframes.every > base.keyframes.every
+    assert speeds["fast"].mapping.final_iterations < base.mapping.final_iterations
+    assert speeds["accurate"].mapping.frames == "all" and base.mapping.frames == "keyframes"
+    assert speeds["accurate"].mapping.final_iterations > base.mapping.final_iterations
