@@ -7,6 +7,7 @@ from pathlib import Path
 
 from slam.data import parse_resolution
 from slam.synth import SynthConfig, write_scene
+from slam.synth.room import PATHS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,7 +28,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--seed", type=int, default=0, metavar="N", help="scene and trajectory seed (default 0)"
     )
     parser.add_argument(
-        "--frames", type=int, default=100, metavar="N", help="number of frames, 2 cm apart (default 100)"
+        "--frames", type=int, default=100, metavar="N", help="number of frames, ~2 cm apart (default 100)"
+    )
+    parser.add_argument(
+        "--path",
+        choices=PATHS,
+        default="orbit",
+        help="camera path: 'orbit', an open arc around the table (default); 'loop', one closed lap of a "
+        "small circle looking outwards, so the last frames see what the first saw (loop closure)",
+    )
+    parser.add_argument(
+        "--depth-noise",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="Kinect-like depth noise: per-pixel Gaussian of std F * (0.0012 + 0.0019 (z - 0.4)^2) m "
+        "(default 0 = exact depth)",
+    )
+    parser.add_argument(
+        "--exposure",
+        type=float,
+        default=0.0,
+        metavar="E",
+        help="auto-exposure drift: colour = clip(gain * colour + bias), gain = exp(E * s) and bias = "
+        "0.1 E * s' with s, s' smooth in [-1, 1] over tens of frames; recorded per frame in scene.json "
+        "(default 0 = fixed exposure)",
     )
     parser.add_argument(
         "--resolution", default="160x120", metavar="WxH", help="WIDTHxHEIGHT (default 160x120)"
@@ -51,7 +76,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = SynthConfig(
-        seed=args.seed, frames=args.frames, resolution=parse_resolution(args.resolution), classes=args.classes
+        seed=args.seed,
+        frames=args.frames,
+        resolution=parse_resolution(args.resolution),
+        classes=args.classes,
+        path=args.path,
+        depth_noise=args.depth_noise,
+        exposure=args.exposure,
     )
     summary = write_scene(args.out, config, overwrite=args.overwrite, progress=not args.quiet)
     width, height = summary.resolution

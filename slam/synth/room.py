@@ -581,3 +581,46 @@ def camera_path(frames: int, seed: int = 0) -> np.ndarray:  # -> [frames, 4, 4] 
         axis=1,
     )
     return np.stack([look_at(p, t) for p, t in zip(positions, targets, strict=True)])
+
+
+PATHS = ("orbit", "loop")
+LOOP_CENTER = (0.0, -1.0)  # over the free floor between the table and the sofa
+LOOP_MAX_RADIUS_M = 0.45  # keeps the circle over that free floor (table edge y = -0.4, sofa front -1.6)
+LOOP_LOOK_M = 2.0  # horizontal distance to the look-at targets
+
+
+def loop_radius(frames: int) -> float:
+    """The loop's radius: STEP_M of travel per frame, capped so the circle stays over free floor."""
+    return min(LOOP_MAX_RADIUS_M, frames * STEP_M / (2.0 * math.pi))
+
+
+def loop_path(frames: int, seed: int = 0) -> np.ndarray:  # -> [frames, 4, 4] camera-to-world
+    """One lap of a small circle beside the table, looking outwards, so the view pans once round the room.
+
+    Frame k sits at angle phi_k = phi_0 + 2 pi k / frames and looks outwards along phi_k, at targets
+    LOOP_LOOK_M away whose height (pitch) varies; the camera height varies too. Every modulation is
+    periodic in phi, so the pose after the last one is the first again: the last frame is one step
+    from the first and sees the same wall and furniture after the camera has seen the rest of the room
+    (a loop closure). Travel is STEP_M per frame up to ~140 frames (less beyond, the radius is capped)
+    and the view turns 360 / frames degrees per frame (3 at 120 frames).
+    """
+    rng = np.random.default_rng(seed + 2_000_003)
+    phi = rng.uniform(0.0, 2.0 * math.pi) + 2.0 * math.pi * np.arange(frames) / frames
+    phases = rng.uniform(0.0, 2.0 * math.pi, size=2)
+    outward = np.stack([np.cos(phi), np.sin(phi), np.zeros(frames)], axis=1)
+    height = 1.35 + 0.05 * np.sin(2.0 * phi + phases[0])
+    positions = np.array([*LOOP_CENTER, 0.0]) + loop_radius(frames) * outward
+    positions[:, 2] = height
+    targets = positions + LOOP_LOOK_M * outward
+    targets[:, 2] = 0.95 + 0.15 * np.sin(3.0 * phi + phases[1])
+    return np.stack([look_at(p, t) for p, t in zip(positions, targets, strict=True)])
+
+
+def camera_poses(path: str, frames: int, seed: int = 0) -> np.ndarray:  # -> [frames, 4, 4] camera-to-world
+    """The poses of the named path: "orbit" (`camera_path`) or "loop" (`loop_path`)."""
+    return {"orbit": camera_path, "loop": loop_path}[path](frames, seed)
+
+
+def path_step(path: str, frames: int) -> float:
+    """Nominal camera travel per frame of the named path, in metres (recorded in scene.json)."""
+    return STEP_M if path == "orbit" else 2.0 * math.pi * loop_radius(frames) / frames

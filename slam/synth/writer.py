@@ -8,13 +8,16 @@
     DIR/scene.json                             our own description of the room (loaders never need it)
 
 Every file is written atomically; scene.json comes last, so its presence means a complete scene.
-The same seed, frame count, resolution and class list give byte-identical files.
+The same configuration gives byte-identical files. The options `path`, `depth_noise` and `exposure`
+(see `SynthConfig`) default to the original orbit with exact depth and fixed exposure, whose images,
+depth, labels and poses are unchanged by their existence.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import math
 import re
 import time
 from dataclasses import asdict, dataclass
@@ -28,14 +31,16 @@ from slam import __version__
 from slam.synth.room import (
     AMBIENT,
     DIRECTIONAL_LIGHTS,
+    PATHS,
     POINT_LIGHT,
-    STEP_M,
     Room,
     build_room,
-    camera_path,
+    camera_poses,
+    path_step,
     render_view,
     synth_camera,
 )
+from slam.synth.sensor import add_depth_noise, apply_exposure, exposure_curve
 from treegen.atomic import atomic_write_bytes, atomic_write_text
 from treegen.classlist import class_list_sha256, load_class_list
 from treegen.errors import TreegenError
@@ -58,10 +63,21 @@ class SynthError(TreegenError):
 
 @dataclass(frozen=True)
 class SynthConfig:
+    """What to render: the room (seed, classes), the camera path and the simulated sensor effects.
+
+    path: "orbit" (`room.camera_path`, an open arc around the table) or "loop" (`room.loop_path`, one
+    closed lap whose last frame sees what the first saw). depth_noise: factor on the Kinect axial noise
+    std (`sensor.kinect_depth_sigma`), 0 = exact depth. exposure: strength of the drifting per-frame
+    gain exp(exposure * s) and bias 0.1 * exposure * s' (`sensor.exposure_curve`), 0 = fixed exposure.
+    """
+
     seed: int = 0
     frames: int = 100
     resolution: tuple[int, int] = (160, 120)  # width, height
     classes: Path | None = None  # class list; None = the shipped Replica list
+    path: str = "orbit"
+    depth_noise: float = 0.0
+    exposure: float = 0.0
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -69,6 +85,11 @@ class SynthConfig:
         width, height = self.resolution
         if width < 8 or height < 8:
             raise SynthError(f"resolution {width}x{height} is too small (at least 8x8)")
+        if self.path not in PATHS:
+            raise SynthError(f"unknown camera path {self.path!r}; choose one of {', '.join(PATHS)}")
+        for label, value in (("depth noise", self.depth_noise), ("exposure", self.exposure)):
+            if not (math.isfinite(value) and value >= 0.0):
+                raise SynthError(f"{label} must be a finite number >= 0 (0 = off), got {value}")
 
 
 @dataclass(frozen=True)
@@ -89,9 +110,12 @@ def write_scene(
     _prepare_output(out, overwrite)
     room = build_room(config.seed, config.classes)
     camera = synth_camera(*config.resolution)
-    poses = camera_path(config.frames, config.seed)
+    poses = camera_poses(config.path, config.frames, config.seed)
+    gains, biases = exposure_curve(config.frames, config.exposure, config.seed)
     for i in tqdm(range(config.frames), desc="slam synth", unit="frame", disable=not progress):
         color, depth, labels = render_view(room, poses[i], camera)
+        color = apply_exposure(color, gains[i], biases[i])
+        depth = add_depth_noise(depth, config.depth_noise, config.seed, i)
         atomic_write_bytes(out / "results" / f"frame{i:06d}.jpg", encode_jpeg(color))
         atomic_write_bytes(out / "results" / f"depth{i:06d}.png", encode_depth(depth, i))
         atomic_write_bytes(out / "semantic_class" / f"semantic_class_{i}.png", encode_labels(labels))
@@ -172,7 +196,9 @@ def describe(room: Room, config: SynthConfig) -> dict:
             "axes": "OpenCV (x right, y down, z forward)",
         },
         "depth_scale": DEPTH_SCALE,
-        "step_m": STEP_M,
+        "path": config.path,
+        "step_m": path_step(config.path, config.frames),
+        "sensor": describe_sensor(config),
         "room": {
             "size_m": list(room.size),
             "world": "z up, floor at z = 0",
@@ -205,6 +231,24 @@ def describe(room: Room, config: SynthConfig) -> dict:
             for o in room.objects
         ],
         "dropped_kinds": list(room.dropped),
+    }
+
+
+def describe_sensor(config: SynthConfig) -> dict:
+    """scene.json's "sensor": the depth noise model and the exact per-frame exposure gains and biases."""
+    gains, biases = exposure_curve(config.frames, config.exposure, config.seed)
+    return {
+        "depth_noise": {
+            "factor": config.depth_noise,
+            "model": "depth + N(0, sigma(z)^2) per pixel, sigma(z) = factor * (0.0012 + 0.0019 (z - 0.4)^2) "
+            "m (Nguyen et al. 2012), seeded by (seed, frame); then 16-bit quantisation",
+        },
+        "exposure": {
+            "strength": config.exposure,
+            "model": "colour = clip(gain[i] * colour + bias[i], 0, 1), before JPEG encoding",
+            "gain": gains.tolist(),
+            "bias": biases.tolist(),
+        },
     }
 
 
