@@ -190,8 +190,17 @@ def semantic_cell(plan: Plan, seed: int, codec: str) -> Cell:
     return synthetic_cell(synth_scene(plan, seed), codec)
 
 
+# Cells that measure time, trajectories or storage skip the final map refinement: it changes none of
+# their numbers but the renders and was most of each quick cell's time.
+UNREFINED = {"mapping": {"final_iterations": 0}}
+UNREFINED_TAG = "unrefined"
+
+
 def room0_runtime_cell(plan: Plan, codec: str) -> Cell:
-    return dataset_cell(ROOM0, "replica", plan.synth_resolution, plan.room0_frames, codec)
+    return dataset_cell(
+        ROOM0, "replica", plan.synth_resolution, plan.room0_frames, codec,
+        tag=UNREFINED_TAG, overrides=UNREFINED,
+    )  # fmt: skip
 
 
 # ----- paper numbers (DESIGN.md section 4 and paper/hier-slam-pp.tex tables), never mixed with ours -------
@@ -545,8 +554,13 @@ def scaling_section(ctx: Context) -> Section:
     measured: dict[tuple[str, str], CellResult] = {}
     for codec in SEMANTIC_CODECS:
         cells = {
-            REPLICA_TREE: synthetic_cell(synth_scene(plan, 0, plan.scaling_frames), codec),
-            SCANNET_TREE: synthetic_cell(scannet_scene, codec, tree=SCANNET_TREE, tag="scannet-tree"),
+            REPLICA_TREE: synthetic_cell(
+                synth_scene(plan, 0, plan.scaling_frames), codec, tag=UNREFINED_TAG, overrides=UNREFINED
+            ),
+            SCANNET_TREE: synthetic_cell(
+                scannet_scene, codec, tree=SCANNET_TREE, tag=f"scannet-tree-{UNREFINED_TAG}",
+                overrides=UNREFINED,
+            ),  # fmt: skip
         }
         for name, cell in cells.items():
             result = ctx.run(cell, section)
@@ -739,14 +753,22 @@ def tracking_section(ctx: Context) -> Section:
     plan = ctx.plan
     rows = []
     seven = ctx.run(
-        dataset_cell(SEVEN_SCENES, "7scenes", plan.seven_resolution, plan.seven_frames, "none"), section
-    )
+        dataset_cell(
+            SEVEN_SCENES, "7scenes", plan.seven_resolution, plan.seven_frames, "none",
+            tag=UNREFINED_TAG, overrides=UNREFINED,
+        ),
+        section,
+    )  # fmt: skip
     if seven is not None:
         rows.append(_our_tracking_row("7-Scenes redkitchen", "ours, codec none (RGB-D)", seven))
         rows += _open3d_rows(ctx, section)
     room0 = ctx.run(
-        dataset_cell(ROOM0, "replica", plan.room0_resolution, plan.room0_tracking_frames, "onehot"), section
-    )
+        dataset_cell(
+            ROOM0, "replica", plan.room0_resolution, plan.room0_tracking_frames, "onehot",
+            tag=UNREFINED_TAG, overrides=UNREFINED,
+        ),
+        section,
+    )  # fmt: skip
     if room0 is not None:
         rows.append(_our_tracking_row("Replica room0", "ours, codec onehot (RGB-D)", room0, PAPER_ROOM0))
     rows += _mono_rows(ctx, section)
@@ -757,7 +779,8 @@ def tracking_section(ctx: Context) -> Section:
         "",
         "ATE RMSE and mean: camera centres after Umeyama alignment (SE(3) for RGB-D, Sim(3) for monocular). "
         'ATE SplaTAM-style: the mean-based number SplaTAM and Hier-SLAM print as "ATE RMSE", the one the '
-        "paper's tables hold. Depth L1, PSNR and SSIM: the final map rendered at every processed frame. "
+        "paper's tables hold. Depth L1, PSNR and SSIM: the map after the last frame (no final refinement) "
+        "rendered at every processed frame. "
         "Paper columns: Hier-SLAM++ one-hot on the whole room0 sequence at 1200x680 on a GPU (not the same "
         "frames).",
         "",
@@ -829,7 +852,8 @@ def _open3d_rows(ctx: Context, section: Section) -> list[list[str]]:
 
 def mono_cell(plan: Plan, correction: bool) -> Cell:
     scene = synth_scene(plan, 0, plan.mono_frames)
-    return synthetic_cell(scene, "onehot", tag=mono_tag(correction), overrides=mono_overrides(correction))
+    tag = f"{mono_tag(correction)}-{UNREFINED_TAG}"
+    return synthetic_cell(scene, "onehot", tag=tag, overrides={**mono_overrides(correction), **UNREFINED})
 
 
 def _mono_rows(ctx: Context, section: Section) -> list[list[str]]:

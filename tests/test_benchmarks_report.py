@@ -82,8 +82,8 @@ def test_a_tiny_report_with_absent_data(tmp_path, monkeypatch, capsys):
     table = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in text.splitlines() if "|" in line}
     assert [table[codec][7] for codec in ("flat", "onehot", "binary")] == ["436", "96", "72"]
     assert table["flat"][6] == "1.000"
-    assert "7scenes-redkitchen-64x48-0-3-none: skipped (dataset 7scenes-redkitchen not found" in text
-    assert "replica-room0-64x48-0-3-onehot: skipped" in text
+    assert "7scenes-redkitchen-64x48-0-3-none-unrefined: skipped (dataset 7scenes-redkitchen not found" in text
+    assert "replica-room0-64x48-0-3-onehot-unrefined: skipped" in text
     assert "| synthetic room | ours mono, simulated prior, scale/shift correction on |" in text
     assert "| 64x48 | 2000 | 4 | 20.0 | 40.0 | 60.0 | 2.0 | 8.0 | 1.5 | 5.00 | 40.0 |" in text
     with Image.open(out / "semantics.png") as image:
@@ -91,7 +91,8 @@ def test_a_tiny_report_with_absent_data(tmp_path, monkeypatch, capsys):
     lines = read_results(out / "results.jsonl")
     assert sorted(r["cell"] for r in lines if r["kind"] == "cell") == [
         "synth-s0-64x48-3f-binary", "synth-s0-64x48-3f-flat", "synth-s0-64x48-3f-onehot",
-        "synth-s0-64x48-3f-onehot-mono-corrected", "synth-s0-64x48-3f-onehot-mono-uncorrected",
+        "synth-s0-64x48-3f-onehot-mono-corrected-unrefined",
+        "synth-s0-64x48-3f-onehot-mono-uncorrected-unrefined",
     ]  # fmt: skip
     assert [r["backend"] for r in lines if r["kind"] == "render"] == ["torch", "cpu"]
     capsys.readouterr()
