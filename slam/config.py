@@ -358,6 +358,89 @@ class MonoConfig:
 
 
 @dataclass(frozen=True)
+class LoopConfig:
+    """Loop closure on keyframes: place recognition, RGB-D verification, pose-graph optimisation
+    (slam.loops)."""
+
+    enabled: bool = False
+    """Look for loops whenever a keyframe is added (RGB-D only). Off until measured better on the presets."""
+    descriptor_width: int = 16
+    """Width in pixels of the keyframe descriptor's thumbnails (height from the aspect ratio): 16x12 keeps
+    the layout of a view and averages away texture and noise, and costs nothing to compare."""
+    min_similarity: float = 0.6
+    """Cosine similarity of two descriptors (grey and depth thumbnails, zero-mean) above which a keyframe
+    becomes a candidate; low on purpose: the geometric checks and the registration do the rejecting."""
+    min_gap: int = 10
+    """Candidates are at least this many keyframes older than the current one: closer keyframes are
+    already tied to it by the odometry chain and the mapping window."""
+    min_frame_gap: int = 30
+    """... and at least this many frames older (keyframes can be dense where new geometry appears)."""
+    max_distance_m: float = 1.0
+    """Largest distance between the two cameras under the current estimates: drift stays well below this
+    over a room-sized loop, and a distant look-alike is no loop."""
+    max_angle_deg: float = 45.0
+    """Largest rotation between the two cameras under the current estimates (views that far apart share
+    too little of the scene to register)."""
+    max_candidates: int = 2
+    """Plausible candidates verified per keyframe, the most similar first (each costs one registration)."""
+    icp_levels: int = 3
+    """Pyramid levels of the registration (pixel strides 4, 2, 1 for 3): the coarse levels widen the basin
+    of convergence at a fraction of the cost."""
+    icp_iterations: int = 8
+    """Gauss-Newton iterations per pyramid level (each stops early on a negligible step)."""
+    icp_distance_m: float = 0.1
+    """Correspondences farther apart than this are ignored while registering (projective association)."""
+    inlier_distance_m: float = 0.02
+    """A valid pixel of the current keyframe is an inlier when its point-to-plane distance after
+    registration is below this (a pixel's footprint at a few metres on the CPU presets' images)."""
+    min_inlier_fraction: float = 0.5
+    """Accept a loop only if at least this fraction of the current keyframe's valid pixels are inliers:
+    views of different places do not overlap in 3-D. Planar walls and floors alone make ~20 % of a
+    synthetic room view's pixels inliers for a wrong pose; true loops measured ~90 % (tests/test_loops.py)."""
+    max_rmse_m: float = 0.01
+    """... and if the inliers' RMS point-to-plane distance is below this."""
+    max_correction_m: float = 0.3
+    """... and if the registration moved the relative pose of the current estimates by at most this much:
+    a larger jump means the initial pose was wrong, and ICP converged to a local minimum or a look-alike."""
+    max_correction_deg: float = 10.0
+    """... and by at most this rotation."""
+    odometry_sigma_m: float = 0.01
+    """Standard deviation of the translation of an odometry edge (consecutive keyframes, a few frames of
+    tracking apart) in the pose graph."""
+    odometry_sigma_deg: float = 0.5
+    """Standard deviation of the rotation of an odometry edge."""
+    loop_sigma_m: float = 0.02
+    """Standard deviation of the translation of a verified loop edge; with `kernel_width` it sets the
+    residual beyond which a loop loses its weight (3 x 2 cm: drift up to a few decimetres is corrected)."""
+    loop_sigma_deg: float = 1.0
+    """Standard deviation of the rotation of a loop edge."""
+    robust_kernel: Literal["huber", "cauchy"] = "cauchy"
+    """M-estimator of the loop edges (gtsam.noiseModel.Robust). On a 40-edge square with 30 cm drift
+    (tests/test_loops.py) "cauchy" corrected the end to 2 mm and ignored a false loop claiming two places
+    2 m apart coincide (end error 31 cm with it alone, drift 30 cm); "huber" (bounded but not vanishing
+    force) let that loop bend the trajectory to 1.25 m."""
+    kernel_width: float = 3.0
+    """Width of the robust kernel in standard deviations (whitened residual units); at 1 the Cauchy kernel
+    also ignored the correct loop of 30 cm."""
+    refine_iterations: int = 20
+    """Mapping iterations over random keyframes after a correction, to blend the moved parts of the map;
+    0 turns the refinement off."""
+
+    def __post_init__(self) -> None:
+        _check_positive(
+            self, "descriptor_width", "min_gap", "min_frame_gap", "max_distance_m", "max_angle_deg",
+            "max_candidates", "icp_levels", "icp_iterations", "icp_distance_m", "inlier_distance_m",
+            "max_rmse_m", "max_correction_m", "max_correction_deg", "odometry_sigma_m",
+            "odometry_sigma_deg", "loop_sigma_m", "loop_sigma_deg", "kernel_width",
+        )  # fmt: skip
+        _check_non_negative(self, "refine_iterations")
+        _check_unit_interval(self, "min_inlier_fraction")
+        _check_choice(self, "robust_kernel", ("huber", "cauchy"))
+        if not -1.0 <= self.min_similarity <= 1.0:
+            raise ConfigError(f"LoopConfig.min_similarity must be in [-1, 1], got {self.min_similarity!r}")
+
+
+@dataclass(frozen=True)
 class SlamConfig:
     """The whole SLAM loop. Defaults aim at <= 3 s per 160x120 frame on one CPU thread."""
 
@@ -371,6 +454,8 @@ class SlamConfig:
     """"rgbd": depth from the sensor; "mono": colour only, depth from `mono.prior` (paper III-C)."""
     mono: MonoConfig = field(default_factory=MonoConfig)
     """Settings of the monocular mode (ignored in rgbd mode)."""
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    """Loop closure with pose-graph optimisation (RGB-D; off by default)."""
     max_gaussians: int | None = None
     """Upper bound on the map size; above it the lowest-opacity Gaussians are removed. None: unbounded."""
     backend: Literal["auto", "torch", "cpu", "gsplat"] = "auto"

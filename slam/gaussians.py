@@ -16,6 +16,10 @@ drops the rows of the removed Gaussians, so every surviving Gaussian keeps exact
 With `sparse=True` the optimiser is `slam.optim.SelectiveAdam`: a step updates only the Gaussians whose
 gradient is non-zero (those the view touched), and a per-row step counter (new rows at 0) joins the moments
 as row-aligned state.
+
+Besides the parameters every Gaussian has an anchor [N] int64 (not optimised): the trajectory position of
+the frame whose densification created it, so that a loop closure (slam.loops) moves it rigidly with the
+correction of that frame's keyframe. New Gaussians start anchored to position 0 until `anchor_newest`.
 """
 
 from __future__ import annotations
@@ -75,6 +79,7 @@ class GaussianMap:
         self.params: dict[str, Tensor] = {
             name: value.to(self.device).requires_grad_(True) for name, value in empty.items()
         }
+        self.anchors = torch.zeros(0, dtype=torch.int64, device=self.device)  # [N] trajectory positions
         groups = [
             {"params": [self.params[name]], "lr": getattr(learning_rates, name), "name": name}
             for name in self._optimised()
@@ -132,7 +137,7 @@ class GaussianMap:
     # ----- structure changes -------------------------------------------------------------------------------
     def add(self, new: dict[str, Tensor]) -> None:
         """Append Gaussians (a row per Gaussian in every parameter); their Adam moments (and, sparse, step
-        counts) start at zero."""
+        counts) start at zero, their anchors at 0."""
         count = _check_rows(new, self.dim)
         if count == 0:
             return
@@ -140,6 +145,21 @@ class GaussianMap:
             lambda old, name: torch.cat([old, new[name].to(old)], dim=0),
             lambda moment, name: torch.cat([moment, moment.new_zeros((count, *moment.shape[1:]))]),
         )
+        self.anchors = torch.cat([self.anchors, self.anchors.new_zeros(count)])
+
+    def anchor_newest(self, count: int, anchor: int) -> None:
+        """Anchor the last `count` Gaussians (those just added) to trajectory position `anchor`."""
+        if count > 0:
+            self.anchors[len(self) - count :] = anchor
+
+    def move_means(self, means: Tensor) -> None:  # [N, 3]
+        """Replace the centres in place (a loop correction); the optimiser state stays with its rows."""
+        if means.shape != self.means.shape:
+            raise ValueError(
+                f"GaussianMap.move_means needs shape {list(self.means.shape)}, got {list(means.shape)}"
+            )
+        with torch.no_grad():
+            self.params["means"].copy_(means)
 
     def remove(self, mask: Tensor) -> None:  # [N] bool, True = remove
         """Drop Gaussians and exactly their rows of the optimiser state."""
@@ -152,6 +172,7 @@ class GaussianMap:
             return
         keep = ~mask.to(self.device)
         self._rebuild(lambda old, _name: old[keep], lambda moment, _name: moment[keep])
+        self.anchors = self.anchors[keep]
 
     def _rebuild(
         self, change_param: Callable[[Tensor, str], Tensor], change_moment: Callable[[Tensor, str], Tensor]
@@ -203,20 +224,28 @@ class GaussianMap:
 
     # ----- checkpoints -------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Parameters and optimiser state (sparse: per-row "step" tensors [N] instead of scalars)."""
+        """Parameters, anchors and optimiser state (sparse: per-row "step" tensors [N] instead of scalars)."""
         return {
             "dim": self.dim,
             "params": {name: value.detach().clone() for name, value in self.params.items()},
+            "anchors": self.anchors.clone(),
             # A deep copy: Optimizer.state_dict() returns the live moment tensors, which later steps mutate.
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
         }
 
     def load_state_dict(self, state: dict) -> None:
         """Restore `state_dict()` exactly; a dense checkpoint also loads into a sparse map (every row then
-        counts the dense steps), a sparse one into a dense map only where all rows took the same steps."""
+        counts the dense steps), a sparse one into a dense map only where all rows took the same steps. A
+        checkpoint without anchors (before loop closure) anchors every Gaussian to position 0."""
         if state["dim"] != self.dim:
             raise ValueError(f"checkpoint map has embedding dimension {state['dim']}, this map {self.dim}")
-        _check_rows(state["params"], self.dim)
+        count = _check_rows(state["params"], self.dim)
+        anchors = state.get("anchors")
+        if anchors is None:
+            anchors = torch.zeros(count, dtype=torch.int64)
+        if tuple(anchors.shape) != (count,):
+            raise ValueError(f"checkpoint map has {count} Gaussians but {len(anchors)} anchors")
+        self.anchors = anchors.to(self.device, torch.int64).clone()
         for name in PARAM_NAMES:
             self.params[name] = state["params"][name].to(self.device).clone().requires_grad_(True)
             group = self._group(name)
