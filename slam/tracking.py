@@ -33,7 +33,7 @@ from torch import Tensor
 
 from slam.config import TrackingConfig
 from slam.pose import invert_pose, point_twist_jacobian, se3_exp
-from slam.render import Camera, check_gaussians, rasterize, rasterize_jacobian
+from slam.render import Camera, check_gaussians, rasterize, rasterize_pose_jacobian
 from slam.timing import Stopwatch
 
 # LM retries a rejected step this many times with a larger damping before giving up for the frame.
@@ -95,17 +95,14 @@ class FrozenMap:
         self, world_to_camera: Tensor, camera: Camera, backend: str, stride: int = 1
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # [4, H, W], [H, W], [H', W', 4, 6], [H', W', 6]
         """`render` and its Jacobian w.r.t. the twist xi of exp(xi) world_to_camera in the same pass, on
-        every `stride`-th pixel and row (slam.render.rasterize_jacobian)."""
+        every `stride`-th pixel and row (slam.render.rasterize_pose_jacobian)."""
         w2c = world_to_camera.to(self.means)
         means_cam = self.means @ w2c[:3, :3].T + w2c[:3, 3]
         values = torch.cat([self.colors, means_cam[:, 2:3]], dim=1)
-        means_jacobian = point_twist_jacobian(means_cam)  # [N, 3, 6]
-        colour_jacobian = means_jacobian.new_zeros(len(means_cam), 3, 6)  # colours do not move with the pose
-        values_jacobian = torch.cat([colour_jacobian, means_jacobian[:, 2:3]], dim=1)
         with self.clock.timed():
-            return rasterize_jacobian(
-                means_cam, self.radii, self.opacities, values, means_jacobian, values_jacobian, camera,
-                stride=stride, backend=backend, validate=False,
+            return rasterize_pose_jacobian(
+                means_cam, self.radii, self.opacities, values, camera, depth_channel=3, stride=stride,
+                backend=backend, validate=False,
             )  # fmt: skip
 
 

@@ -82,7 +82,8 @@ def test_a_tiny_report_with_absent_data(tmp_path, monkeypatch, capsys):
     table = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in text.splitlines() if "|" in line}
     assert [table[codec][7] for codec in ("flat", "onehot", "binary")] == ["436", "96", "72"]
     assert table["flat"][6] == "1.000"
-    assert "7scenes-redkitchen-64x48-0-3-none-unrefined: skipped (dataset 7scenes-redkitchen not found" in text
+    seven = "7scenes-redkitchen-64x48-0-3-none-unrefined"
+    assert f"{seven}: skipped (dataset 7scenes-redkitchen not found" in text
     assert "replica-room0-64x48-0-3-onehot-unrefined: skipped" in text
     assert "| synthetic room | ours mono, simulated prior, scale/shift correction on |" in text
     assert "| 64x48 | 2000 | 4 | 20.0 | 40.0 | 60.0 | 2.0 | 8.0 | 1.5 | 5.00 | 40.0 |" in text

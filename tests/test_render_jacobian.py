@@ -1,5 +1,6 @@
 """`rasterize_jacobian`: the render's forward-mode Jacobian in one pass, compiled kernel and torch twin,
-checked against central finite differences and against autograd's reverse mode (float64)."""
+checked against central finite differences and against autograd's reverse mode (float64); and
+`rasterize_pose_jacobian`, its special case along a camera pose twist."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import torch
 from render_scenes import Scene, plausible_scene, random_scene, tiny_scene
 from test_render_cpu import _require_kernel
 
-from slam.render import rasterize, rasterize_jacobian
+from slam.pose import point_twist_jacobian, se3_exp
+from slam.render import rasterize, rasterize_jacobian, rasterize_pose_jacobian
 
 BACKENDS = ("cpu", "torch")
 
@@ -131,3 +133,68 @@ def test_bad_inputs_are_named(backend):
         rasterize_jacobian(*base, means_jacobian, values_jacobian[:, :2], scene.camera, backend=backend)
     with pytest.raises(ValueError, match="stride must be one of"):
         rasterize_jacobian(*base, means_jacobian, None, scene.camera, backend=backend, stride=3)
+
+
+def twist_jacobians(scene: Scene, depth_channel: int | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The general Jacobians of a pose twist: [I | -[p]x] for the means, dz for the depth channel."""
+    means_jacobian = point_twist_jacobian(scene.means_cam)
+    if depth_channel is None:
+        return means_jacobian, None
+    values_jacobian = means_jacobian.new_zeros(len(scene.means_cam), scene.values.shape[1], 6)
+    values_jacobian[:, depth_channel] = means_jacobian[:, 2]
+    return means_jacobian, values_jacobian
+
+
+@pytest.mark.parametrize("depth_channel", [None, 0, 3])
+@pytest.mark.parametrize("stride", [1, 4])
+def test_pose_jacobian_is_the_general_jacobian_of_a_twist(backend, depth_channel, stride):
+    scene = plausible_scene(48, 32, 1500, 0, seed=5)
+    general = rasterize_jacobian(
+        *scene.raster_args()[:4], *twist_jacobians(scene, depth_channel), scene.camera, backend=backend,
+        stride=stride,
+    )  # fmt: skip
+    pose = rasterize_pose_jacobian(
+        *scene.raster_args()[:4], scene.camera, depth_channel=depth_channel, stride=stride, backend=backend
+    )
+    for got, want in zip(pose, general, strict=True):
+        assert got.shape == want.shape
+        assert float((got - want).abs().max()) <= 1e-12 * max(float(want.abs().max()), 1.0)
+
+
+def test_pose_jacobian_matches_central_differences_of_a_pose(backend):
+    """Moving the camera by exp(xi): the render of the moved means, depth channel recomputed."""
+    scene = tiny_scene()
+    values = torch.cat([scene.values, scene.means_cam[:, 2:3]], dim=1)  # the camera depth appended
+    depth_channel = values.shape[1] - 1
+    _, _, image_jacobian, alpha_jacobian = rasterize_pose_jacobian(
+        scene.means_cam, scene.radii, scene.opacities, values, scene.camera, depth_channel=depth_channel,
+        backend=backend,
+    )  # fmt: skip
+    step = 1e-6
+
+    def render_at(xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        motion = se3_exp(xi).to(scene.means_cam)
+        means = scene.means_cam @ motion[:3, :3].T + motion[:3, 3]
+        moved_values = values.clone()
+        moved_values[:, depth_channel] = means[:, 2]
+        return rasterize(means, scene.radii, scene.opacities, moved_values, scene.camera, backend="torch")
+
+    for t in range(6):
+        xi = torch.zeros(6, dtype=torch.float64)
+        xi[t] = step
+        (image_plus, alpha_plus), (image_minus, alpha_minus) = render_at(xi), render_at(-xi)
+        image_fd = (image_plus - image_minus) / (2 * step)
+        alpha_fd = (alpha_plus - alpha_minus) / (2 * step)
+        assert torch.allclose(image_jacobian[..., t].permute(2, 0, 1), image_fd, atol=1e-6, rtol=1e-6)
+        assert torch.allclose(alpha_jacobian[..., t], alpha_fd, atol=1e-6, rtol=1e-6)
+
+
+def test_pose_jacobian_bad_inputs_are_named(backend):
+    scene = random_scene(10, 3)
+    base = (scene.means_cam, scene.radii, scene.opacities, scene.values)
+    with pytest.raises(ValueError, match=r"depth_channel must be in \[0, 3\)"):
+        rasterize_pose_jacobian(*base, scene.camera, depth_channel=3, backend=backend)
+    with pytest.raises(ValueError, match="stride must be one of"):
+        rasterize_pose_jacobian(*base, scene.camera, stride=3, backend=backend)
+    with pytest.raises(ValueError, match="radii"):
+        rasterize_pose_jacobian(scene.means_cam, -scene.radii, *base[2:], scene.camera, backend=backend)

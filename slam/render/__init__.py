@@ -4,7 +4,14 @@
 backend ("auto", "torch", "cpu", "gsplat"; see `slam.render.backends`).
 """
 
-from slam.render.api import RenderOutput, check_gaussians, rasterize, rasterize_jacobian, render
+from slam.render.api import (
+    RenderOutput,
+    check_gaussians,
+    rasterize,
+    rasterize_jacobian,
+    rasterize_pose_jacobian,
+    render,
+)
 from slam.render.backends import (
     BACKENDS,
     BackendUnavailableError,
@@ -24,6 +31,7 @@ __all__ = [
     "get_rasterizer",
     "rasterize",
     "rasterize_jacobian",
+    "rasterize_pose_jacobian",
     "render",
     "resolve_backend",
 ]

@@ -1,6 +1,7 @@
 """Public rendering entry points: `render` (world-frame Gaussians, one pass for every map),
 `rasterize` (camera-frame values, e.g. colour and depth only during tracking) and `rasterize_jacobian`
-(the same plus forward-mode derivatives along directions of the means: a pose Jacobian in one pass)."""
+(the same plus forward-mode derivatives along directions of the means) and `rasterize_pose_jacobian` (the
+derivatives along a camera pose twist, as tracking needs them)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from slam.pose import point_twist_jacobian
 from slam.render.backends import get_rasterizer, resolve_backend
 from slam.render.camera import Camera
 
@@ -119,6 +121,50 @@ def rasterize_jacobian(
     from slam.render.torch_backend import rasterize_torch_jacobian
 
     return rasterize_torch_jacobian(*args)
+
+
+def rasterize_pose_jacobian(
+    means_cam: Tensor,  # [N, 3] camera frame
+    radii: Tensor,  # [N] metric radius (> 0)
+    opacities: Tensor,  # [N] in [0, 1]
+    values: Tensor,  # [N, K]
+    camera: Camera,
+    *,
+    depth_channel: int | None = None,
+    stride: int = 1,
+    backend: str = "auto",
+    validate: bool = True,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # image [K,H,W], alpha [H,W], [H',W',K,6], [H',W',6]
+    """`rasterize_jacobian` along the twist xi = (rho, phi) of a pose change exp(xi) applied to the
+    camera-frame means (slam.pose.se3_exp), i.e. means_jacobian = point_twist_jacobian(means_cam); channel
+    `depth_channel` of `values` is the camera depth z and moves with it, the other channels are constant.
+    The compiled kernel builds the twist's motion per Gaussian itself, which saves the [N, 3, 6] and
+    [N, K, 6] inputs; other backends build them and call the forward-mode twin."""
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a slam.render.Camera, got {type(camera).__name__}")
+    if validate:
+        check_gaussians(means_cam, radii, opacities, values)
+    channels = int(values.shape[1])
+    if depth_channel is not None and not 0 <= depth_channel < channels:
+        raise ValueError(f"depth_channel must be in [0, {channels}) or None, got {depth_channel!r}")
+    if stride not in TANGENT_STRIDES:
+        raise ValueError(f"stride must be one of {', '.join(map(str, TANGENT_STRIDES))}, got {stride!r}")
+    if resolve_backend(backend, means_cam.device) == "cpu":
+        from slam.render.cpu_backend import rasterize_cpu_pose_jacobian
+
+        return rasterize_cpu_pose_jacobian(
+            means_cam.detach(), radii.detach(), opacities.detach(), values.detach(), depth_channel,
+            *camera.raster_args(), stride,
+        )  # fmt: skip
+    means_jacobian = point_twist_jacobian(means_cam.detach())  # [N, 3, 6]
+    values_jacobian = None
+    if depth_channel is not None:
+        values_jacobian = means_jacobian.new_zeros(len(means_cam), channels, 6)
+        values_jacobian[:, depth_channel] = means_jacobian[:, 2]
+    return rasterize_jacobian(
+        means_cam, radii, opacities, values, means_jacobian, values_jacobian, camera,
+        stride=stride, backend=backend, validate=False,
+    )  # fmt: skip
 
 
 def check_gaussians(means_cam: Tensor, radii: Tensor, opacities: Tensor, values: Tensor) -> int:

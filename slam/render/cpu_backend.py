@@ -116,3 +116,29 @@ def rasterize_cpu_jacobian(
         means_jacobian.contiguous(), values_jacobian,
         float(fx), float(fy), float(cx), float(cy), int(width), int(height), float(near), int(stride),
     ))  # fmt: skip
+
+
+@torch.no_grad()
+def rasterize_cpu_pose_jacobian(
+    means_cam: Tensor,  # [N, 3] camera frame
+    radii: Tensor,  # [N]
+    opacities: Tensor,  # [N]
+    values: Tensor,  # [N, K]
+    depth_channel: int | None,  # the channel of `values` holding camera depth (None: values are constant)
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: int,
+    height: int,
+    near: float = 0.01,
+    stride: int = 1,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # image [K,H,W], alpha [H,W], [H',W',K,6], [H',W',6]
+    """The render and its Jacobian w.r.t. a pose twist applied to the means, the twist's motion built
+    inside the kernel (see `slam.render.api.rasterize_pose_jacobian`)."""
+    _check_inputs(means_cam, radii, opacities, values)
+    return tuple(load_extension().forward_twist(
+        means_cam.contiguous(), radii.contiguous(), opacities.contiguous(), values.contiguous(),
+        -1 if depth_channel is None else int(depth_channel),
+        float(fx), float(fy), float(cx), float(cy), int(width), int(height), float(near), int(stride),
+    ))  # fmt: skip

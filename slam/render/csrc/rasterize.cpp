@@ -486,6 +486,8 @@ void tangent_tiles(const scalar_t* values, int64_t k_channels, const TangentMoti
   for_each_slot(slots, [&](int64_t slot) {
     Scratch<scalar_t> s;
     std::vector<scalar_t> tile_values;   // [n, K]
+    std::vector<scalar_t> tile_motion;   // [n, motion_width]: motion [3, T], value tangents [KT, T], 1 / z
+    const int64_t motion_width = 3 * T + KT * T + 1;
     std::vector<scalar_t> acc(kTile * K), acc_t(kTile * K * T), t_t(kTile * T);
     scalar_t t[kTile], silhouette[kTile];
     bool done[kTile];
@@ -495,6 +497,14 @@ void tangent_tiles(const scalar_t* values, int64_t k_channels, const TangentMoti
       gather_splats(proj, ids.data() + offsets[tile], count, s.splats);
       build_rows(s.splats, r, s.rows);
       gather_values(values, K, order, s.splats, all_channels, tile_values);
+      tile_motion.resize(count * motion_width);  // read by every sampled row: contiguous per tile
+      for (int64_t n = 0; n < count; ++n) {
+        const int64_t rank = s.splats[n].rank;
+        scalar_t* dst = tile_motion.data() + n * motion_width;
+        std::copy_n(motion_of.motion.data() + rank * 3 * T, 3 * T, dst);
+        std::copy_n(motion_of.values.data() + rank * KT * T, KT * T, dst + 3 * T);
+        dst[motion_width - 1] = motion_of.inv_z[rank];
+      }
       const int64_t width = r.x1 - r.x0;
       for (int64_t py = r.y0; py < r.y1; ++py) {
         const bool row_sampled = (py % stride) == 0;
@@ -510,34 +520,35 @@ void tangent_tiles(const scalar_t* values, int64_t k_channels, const TangentMoti
           const RowEntry<scalar_t>& re = s.rows.entries[e];
           const Splat<scalar_t>& g = s.splats[re.n];
           const scalar_t* row = tile_values.data() + re.n * K;
-          const scalar_t* motion = motion_of.motion.data() + g.rank * 3 * T;
-          const scalar_t* vt = motion_of.values.data() + g.rank * KT * T;
+          const scalar_t* motion = tile_motion.data() + re.n * motion_width;
+          const scalar_t* vt = motion + 3 * T;
           const scalar_t dy_term = (static_cast<scalar_t>(py) - g.v) * g.inv_sy * g.inv_sy;
-          for (int32_t px = re.x_lo; px <= re.x_hi; ++px) {
+          // One pixel's compositing step, with its tangents when `with_tangents` (a pixel of the grid).
+          auto step = [&](int32_t px, auto with_tangents) {
             const int64_t j = px - r.x0;
-            if (done[j]) continue;
+            if (done[j]) return;
             const scalar_t dx = static_cast<scalar_t>(px) - g.u;
             const scalar_t a = dx * g.inv_sx;
             const scalar_t q = a * a + re.qy;
-            if (q > g.q_max) continue;
+            if (q > g.q_max) return;
             const scalar_t o_gauss = g.opacity * std::exp(scalar_t(-0.5) * q);
             const scalar_t alpha = std::min(clamp, o_gauss);
-            if (alpha < alpha_min) continue;
+            if (alpha < alpha_min) return;
             const scalar_t t_next = t[j] * (scalar_t(1) - alpha);
             if (t_next < t_min) {
               done[j] = true;
               --running;
-              continue;
+              return;
             }
             const scalar_t w = alpha * t[j];
             scalar_t* __restrict out = acc.data() + j * K;
             for (int64_t k = 0; k < K; ++k) out[k] += w * row[k];
-            if (row_sampled && (px % stride) == 0) {
+            if constexpr (decltype(with_tangents)::value) {
               // d alpha per direction (zero under the opacity clamp), dw = d alpha T + alpha dT.
               const bool free = o_gauss <= clamp;
               const scalar_t cu = free ? alpha * dx * g.inv_sx * g.inv_sx : scalar_t(0);
               const scalar_t cv = free ? alpha * dy_term : scalar_t(0);
-              const scalar_t cz = free ? -alpha * q * motion_of.inv_z[g.rank] : scalar_t(0);
+              const scalar_t cz = free ? -alpha * q * motion[motion_width - 1] : scalar_t(0);
               const scalar_t one_minus = scalar_t(1) - alpha, tj_now = t[j];
               scalar_t* __restrict tj = t_t.data() + (j / stride) * T;
               scalar_t* __restrict out_t = acc_t.data() + (j / stride) * K * T;
@@ -556,6 +567,18 @@ void tangent_tiles(const scalar_t* values, int64_t k_channels, const TangentMoti
             }
             silhouette[j] += w;
             t[j] = t_next;
+          };
+          // Pixels are independent within one Gaussian's step, so the grid pixels of a sampled row take
+          // their own loop: the tangent work then scales with the grid, not with the row.
+          if (!row_sampled) {
+            for (int32_t px = re.x_lo; px <= re.x_hi; ++px) step(px, std::false_type{});
+          } else {
+            const int32_t grid_mask = static_cast<int32_t>(stride - 1);  // stride is a power of two
+            if (grid_mask != 0)
+              for (int32_t px = re.x_lo; px <= re.x_hi; ++px)
+                if ((px & grid_mask) != 0) step(px, std::false_type{});
+            for (int32_t px = (re.x_lo + grid_mask) & ~grid_mask; px <= re.x_hi; px += stride)
+              step(px, std::true_type{});
           }
         }
         const int64_t row_pix = py * cam.width + r.x0;
@@ -827,9 +850,83 @@ std::vector<at::Tensor> forward(const at::Tensor& means, const at::Tensor& radii
   return {image, alpha, final_t, n_contrib, to_tensor(offsets), to_tensor(ids), proj, order_tensor};
 }
 
-// Returns [image [K,H,W], alpha [H,W], image tangents [H',W',K,T], alpha tangents [H',W',T]] (pixel-major: the
-// per-pixel Jacobians) for the means' Jacobian [N, 3, T] and the values' [N, K, T] (or an empty tensor: none).
-// Tangents are computed on every `stride`-th pixel of every `stride`-th row only (H' = ceil(H / stride)).
+// The motion of the left-multiplied pose twist xi = (rho, phi) (slam.pose.se3_exp): d p / d xi = [I | -[p]x]
+// for each camera-frame mean p, built from the means themselves (no [N, 3, 6] input), and the same dz as
+// the tangent of the value channel `depth_channel` (camera depth; < 0: no value moves).
+template <typename scalar_t>
+TangentMotion<scalar_t> twist_motion(const scalar_t* means, int64_t depth_channel,
+                                     const std::vector<int32_t>& order, const Camera& cam) {
+  constexpr int64_t T = 6;
+  const int64_t m = static_cast<int64_t>(order.size()), KT = depth_channel >= 0 ? 1 : 0;
+  TangentMotion<scalar_t> out{std::vector<scalar_t>(m * 3 * T), std::vector<scalar_t>(m),
+                              std::vector<scalar_t>(m * KT * T)};
+  const scalar_t fx = static_cast<scalar_t>(cam.fx), fy = static_cast<scalar_t>(cam.fy);
+  at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t i = order[r];
+      const scalar_t x = means[3 * i], y = means[3 * i + 1], z = means[3 * i + 2];
+      const scalar_t inv_z = scalar_t(1) / z;
+      const scalar_t d_mean[3][T] = {{1, 0, 0, 0, z, -y}, {0, 1, 0, -z, 0, x}, {0, 0, 1, y, -x, 0}};
+      scalar_t* dst = out.motion.data() + r * 3 * T;
+      for (int64_t d = 0; d < T; ++d) {
+        const scalar_t dz = d_mean[2][d];
+        dst[d] = fx * inv_z * (d_mean[0][d] - x * inv_z * dz);
+        dst[T + d] = fy * inv_z * (d_mean[1][d] - y * inv_z * dz);
+        dst[2 * T + d] = dz;
+        if (KT) out.values[r * T + d] = dz;
+      }
+      out.inv_z[r] = inv_z;
+    }
+  });
+  return out;
+}
+
+// The passes shared by forward_tangents and forward_twist: projection, depth order and tile binning, then
+// `motion_of(order)` (a TangentMotion) and the tangent compositing. Returns [image [K,H,W], alpha [H,W],
+// image tangents [H',W',K,T], alpha tangents [H',W',T]] (pixel-major: the per-pixel Jacobians); tangents
+// are computed on every `stride`-th pixel of every `stride`-th row only (H' = ceil(H / stride)).
+template <typename MotionOf>
+std::vector<at::Tensor> tangent_pass(const at::Tensor& means, const at::Tensor& radii, const at::Tensor& opacities,
+                                     const at::Tensor& values, int64_t n_tangents,
+                                     const std::vector<int64_t>& tangent_channels, const Camera& cam,
+                                     int64_t stride, MotionOf&& motion_of) {
+  const int64_t n = means.size(0), k = values.size(1), height = cam.height, width = cam.width;
+  TORCH_CHECK(stride >= 1 && kTile % stride == 0 && (stride & (stride - 1)) == 0,
+              "rasterize_cpu: the tangent stride must be a power of two dividing ", kTile);
+  const auto opts = means.options();
+  at::Tensor image = at::zeros({k, height, width}, opts);
+  at::Tensor alpha = at::zeros({height, width}, opts);
+  const int64_t rows = (height + stride - 1) / stride, cols = (width + stride - 1) / stride;
+  at::Tensor image_t = at::zeros({rows, cols, k, n_tangents}, opts);
+  at::Tensor alpha_t = at::zeros({rows, cols, n_tangents}, opts);
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_cpu_tangent_pass", [&] {
+    const Projector<scalar_t> project(means.data_ptr<scalar_t>(), radii.data_ptr<scalar_t>(),
+                                      opacities.data_ptr<scalar_t>(), cam);
+    const std::vector<int32_t> order = depth_order(project, n);
+    const int64_t m = static_cast<int64_t>(order.size());
+    std::vector<scalar_t> proj(m * kProjColumns);
+    at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) project(order[r], proj.data() + r * kProjColumns);
+    });
+    std::vector<int32_t> offsets, ids;
+    bin_tiles(proj.data(), m, cam, offsets, ids);
+    const TangentMotion<scalar_t> motion = motion_of(scalar_t(0), order);
+    auto run = [&](auto fixed) {
+      tangent_tiles<scalar_t, decltype(fixed)::value>(
+          values.data_ptr<scalar_t>(), k, motion, tangent_channels, n_tangents, order.data(), proj.data(),
+          offsets, ids, cam, stride, image.data_ptr<scalar_t>(), alpha.data_ptr<scalar_t>(),
+          image_t.data_ptr<scalar_t>(), alpha_t.data_ptr<scalar_t>());
+    };
+    if (n_tangents == 6)  // a pose twist
+      run(std::integral_constant<int, 6>{});
+    else
+      run(std::integral_constant<int, 0>{});
+  });
+  return {image, alpha, image_t, alpha_t};
+}
+
+// Tangents along T directions of the means given as their Jacobian [N, 3, T], and of the values [N, K, T]
+// (or an empty tensor: none); see tangent_pass for the outputs.
 std::vector<at::Tensor> forward_tangents(const at::Tensor& means, const at::Tensor& radii,
                                          const at::Tensor& opacities, const at::Tensor& values,
                                          const at::Tensor& means_jacobian, const at::Tensor& values_jacobian,
@@ -851,17 +948,10 @@ std::vector<at::Tensor> forward_tangents(const at::Tensor& means, const at::Tens
     TORCH_CHECK(values_jacobian.is_contiguous() && values_jacobian.scalar_type() == means.scalar_type(),
                 "rasterize_cpu: values_jacobian must be contiguous with the inputs' dtype");
   }
-  const auto opts = means.options();
-  at::Tensor image = at::zeros({k, height, width}, opts);
-  at::Tensor alpha = at::zeros({height, width}, opts);
-  TORCH_CHECK(stride >= 1 && kTile % stride == 0, "rasterize_cpu: the tangent stride must divide ", kTile);
-  const int64_t rows = (height + stride - 1) / stride, cols = (width + stride - 1) / stride;
-  at::Tensor image_t = at::zeros({rows, cols, k, n_tangents}, opts);
-  at::Tensor alpha_t = at::zeros({rows, cols, n_tangents}, opts);
-  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_cpu_forward_tangents", [&] {
-    std::vector<int64_t> tangent_channels;
-    const scalar_t* vt = has_values_jacobian ? values_jacobian.data_ptr<scalar_t>() : nullptr;
-    if (vt != nullptr) {  // the channels whose tangent is non-zero somewhere
+  std::vector<int64_t> tangent_channels;
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "rasterize_cpu_tangent_channels", [&] {
+    if (has_values_jacobian) {  // the channels whose tangent is non-zero somewhere
+      const scalar_t* vt = values_jacobian.data_ptr<scalar_t>();
       std::vector<char> nonzero(k, 0);
       for (int64_t i = 0; i < n; ++i)
         for (int64_t c = 0; c < k; ++c)
@@ -869,31 +959,33 @@ std::vector<at::Tensor> forward_tangents(const at::Tensor& means, const at::Tens
       for (int64_t c = 0; c < k; ++c)
         if (nonzero[c]) tangent_channels.push_back(c);
     }
-    const Projector<scalar_t> project(means.data_ptr<scalar_t>(), radii.data_ptr<scalar_t>(),
-                                      opacities.data_ptr<scalar_t>(), cam);
-    const std::vector<int32_t> order = depth_order(project, n);
-    const int64_t m = static_cast<int64_t>(order.size());
-    std::vector<scalar_t> proj(m * kProjColumns);
-    at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) project(order[r], proj.data() + r * kProjColumns);
-    });
-    std::vector<int32_t> offsets, ids;
-    bin_tiles(proj.data(), m, cam, offsets, ids);
-    const TangentMotion<scalar_t> motion = tangent_motion(
-        means.data_ptr<scalar_t>(), means_jacobian.data_ptr<scalar_t>(), vt, k, tangent_channels, n_tangents,
-        order, cam);
-    auto run = [&](auto fixed) {
-      tangent_tiles<scalar_t, decltype(fixed)::value>(
-          values.data_ptr<scalar_t>(), k, motion, tangent_channels, n_tangents, order.data(), proj.data(),
-          offsets, ids, cam, stride, image.data_ptr<scalar_t>(), alpha.data_ptr<scalar_t>(),
-          image_t.data_ptr<scalar_t>(), alpha_t.data_ptr<scalar_t>());
-    };
-    if (n_tangents == 6)  // a pose twist
-      run(std::integral_constant<int, 6>{});
-    else
-      run(std::integral_constant<int, 0>{});
   });
-  return {image, alpha, image_t, alpha_t};
+  return tangent_pass(means, radii, opacities, values, n_tangents, tangent_channels, cam, stride,
+                      [&](auto zero, const std::vector<int32_t>& order) {
+                        using scalar_t = decltype(zero);
+                        const scalar_t* vt = has_values_jacobian ? values_jacobian.data_ptr<scalar_t>() : nullptr;
+                        return tangent_motion(means.data_ptr<scalar_t>(), means_jacobian.data_ptr<scalar_t>(), vt,
+                                              k, tangent_channels, n_tangents, order, cam);
+                      });
+}
+
+// Tangents along the 6 parameters of a pose twist applied to the camera-frame means (twist_motion), with
+// `depth_channel` of the values the camera depth (< 0: constant values); see tangent_pass for the outputs.
+std::vector<at::Tensor> forward_twist(const at::Tensor& means, const at::Tensor& radii,
+                                      const at::Tensor& opacities, const at::Tensor& values, int64_t depth_channel,
+                                      double fx, double fy, double cx, double cy, int64_t width, int64_t height,
+                                      double near, int64_t stride) {
+  check_inputs(means, radii, opacities, values);
+  const Camera cam = make_camera(fx, fy, cx, cy, width, height, near);
+  TORCH_CHECK(depth_channel < values.size(1), "rasterize_cpu: depth_channel ", depth_channel, " is not below K = ",
+              values.size(1));
+  std::vector<int64_t> tangent_channels;
+  if (depth_channel >= 0) tangent_channels.push_back(depth_channel);
+  return tangent_pass(means, radii, opacities, values, 6, tangent_channels, cam, stride,
+                      [&](auto zero, const std::vector<int32_t>& order) {
+                        using scalar_t = decltype(zero);
+                        return twist_motion(means.data_ptr<scalar_t>(), depth_channel, order, cam);
+                      });
 }
 
 // Channels whose incoming gradient is non-zero somewhere; the others contribute nothing to any gradient.
@@ -962,4 +1054,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, "Gradients w.r.t. means_cam, radii, opacities and values", no_gil);
   m.def("forward_tangents", &forward_tangents,
         "Composite values and their forward-mode tangents along directions of the means and values", no_gil);
+  m.def("forward_twist", &forward_twist,
+        "Composite values and their forward-mode tangents along the 6 parameters of a camera pose twist", no_gil);
 }
