@@ -99,8 +99,10 @@ def select_candidates(
     camera: Camera,
     config: LoopConfig,
 ) -> list[Candidate]:
-    """Keyframes old enough and similar enough to the current (last) one, the most similar first; the
-    plausible ones (close, small rotation, overlapping view) get reason None, at most `max_candidates`."""
+    """Keyframes old enough and similar enough to the current (last) one, the most similar first: the
+    `max_candidates` most similar plausible ones (close, small rotation, overlapping view; reason None) and
+    the implausible ones more similar than the first of them, at most `max_candidates` (look-alikes worth
+    reporting; further ones are dropped unreported, so a long run's record stays small)."""
     current = len(positions) - 1
     c2w = invert_pose(world_to_camera[current])
     similarities = (descriptors[:current] @ descriptors[current]).tolist()
@@ -110,15 +112,18 @@ def select_candidates(
         if current - k >= config.min_gap and positions[current] - positions[k] >= config.min_frame_gap
     ]
     similar = [k for k in old_enough if similarities[k] >= config.min_similarity]
-    candidates, verified = [], 0
+    plausible: list[Candidate] = []
+    implausible: list[Candidate] = []
     for k in sorted(similar, key=lambda k: (-similarities[k], k)):
         initial = world_to_camera[k] @ c2w
         reason = _implausible(initial, points, world_to_camera[k], camera, config)
-        if reason is None and verified == config.max_candidates:
-            reason = f"not among the {config.max_candidates} most similar plausible keyframes"
-        verified += reason is None
-        candidates.append(Candidate(k, similarities[k], initial, reason))
-    return candidates
+        if reason is None:
+            plausible.append(Candidate(k, similarities[k], initial, None))
+            if len(plausible) == config.max_candidates:
+                break
+        elif not plausible and len(implausible) < config.max_candidates:
+            implausible.append(Candidate(k, similarities[k], initial, reason))
+    return implausible + plausible
 
 
 def _implausible(
@@ -368,14 +373,14 @@ class LoopCloser:
     def add_keyframe(
         self, keyframes: list[Keyframe], positions: list[int], generator: torch.Generator
     ) -> Tensor | None:  # [K, 4, 4] corrections c2w_new = C c2w_old of the keyframes, or None
-        """Describe the newest keyframe (the last of `keyframes`, at trajectory `positions`), look for loops
-        to it and verify them; with one accepted, optimise the graph holding the newest keyframe and return
-        each keyframe's correction."""
+        """Describe the keyframes not described yet (the newest: the last of `keyframes`, at trajectory
+        `positions`), look for loops to the newest and verify them; with one accepted, optimise the graph
+        holding the newest keyframe and return each keyframe's correction (the newest's exactly I)."""
         config = self.config
         newest = keyframes[-1]
-        self.descriptors.append(
-            keyframe_descriptor(newest.color, newest.depth, config.descriptor_width).cpu()
-        )
+        for keyframe in keyframes[len(self.descriptors) :]:
+            descriptor = keyframe_descriptor(keyframe.color, keyframe.depth, config.descriptor_width)
+            self.descriptors.append(descriptor.cpu())
         if len(keyframes) <= config.min_gap:
             return None
         world_to_camera = torch.stack([kf.world_to_camera.double().cpu() for kf in keyframes])
@@ -418,7 +423,10 @@ class LoopCloser:
             return None
         camera_to_world = torch.stack([invert_pose(w2c) for w2c in world_to_camera])
         optimised = optimize_pose_graph(camera_to_world, self.loops, config, fixed=query)
-        return optimised @ world_to_camera
+        corrections = optimised @ world_to_camera
+        corrections = invert_pose(corrections[query]) @ corrections  # the prior holds it to ~1e-6
+        corrections[query] = torch.eye(4, dtype=torch.float64)
+        return corrections
 
     def state_dict(self) -> dict:
         return {

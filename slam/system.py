@@ -15,12 +15,21 @@ Later frames: constant-velocity prediction, tracking (slam.tracking), Gaussians 
 empty, and on keyframes (at most `keyframes.every` frames apart, earlier when the frame shows new geometry;
 with `mapping.frames: all` on every frame) a mapping round (slam.mapping) on the current frame and the
 selected keyframes (slam.keyframes).
+
+Loop closure (`loops.enabled`, RGB-D; slam.loops): each new keyframe is checked against the older ones; an
+accepted loop corrects the keyframes through the pose graph, which holds the new keyframe, so the frames
+between keyframes follow the latest keyframe at or before them, the Gaussians the frame that created them
+(GaussianMap.anchors), and the new keyframe, the frames after it and the world points of the odometry
+reference keep their poses. A frame tracked meanwhile (slam.pipeline: frame t tracked while frame t-1 is
+finished) therefore needs no correction; the one pose it reads that a correction changes, the frame before
+the new keyframe, it reads as tracked (`_tracking_poses`), in both modes, so runs stay reproducible.
 """
 
 from __future__ import annotations
 
 import copy
 import logging
+import threading
 import time
 from collections.abc import Sequence as SequenceOf
 from dataclasses import asdict, dataclass, field, replace
@@ -34,6 +43,7 @@ from slam.config import SlamConfig
 from slam.data import Frame, Sequence
 from slam.gaussians import GaussianMap, LearningRates
 from slam.keyframes import Keyframe, sample_points, select_keyframes
+from slam.loops import LoopCloser, frame_corrections, move_points
 from slam.mapping import MappingStats, densify, missing_pixels, optimize_map, prune
 from slam.metrics.trajectory import Trajectory
 from slam.mono import Alignment, align_prior, placeholder_depth, scale_shift_module
@@ -175,6 +185,13 @@ class SlamSystem:
         self.history = _History()
         self.scene_radius = 0.0
         self.reported_unknown_ids: set[int] = set()
+        if config.loops.enabled and self.mono:
+            raise SlamError("loop closure (loops.enabled) needs sensor depth: config.mode must be 'rgbd'")
+        self.loops = LoopCloser(config.loops, camera)
+        # Poses as tracked, by trajectory position, that a loop correction changed while the next frame
+        # may be tracking from them; read by tracking instead of the corrected history (module docstring).
+        self.tracked_poses: dict[int, Tensor] = {}
+        self._history_lock = threading.Lock()
 
     # ----- the loop ----------------------------------------------------------------------------------------
     @property
@@ -290,6 +307,8 @@ class SlamSystem:
 
     def _finish(self, pending: PendingFrame, started: float) -> FrameResult:
         view, tracking, first = pending.view, pending.tracking, pending.position == 0
+        with self._history_lock:
+            self.tracked_poses.clear()  # the frame that could read them is tracked
         if first:
             self.scene_radius = float(view.depth.max()) / SCENE_RADIUS_DEPTH_RATIO
         clocks = _FrameClocks()
@@ -301,6 +320,7 @@ class SlamSystem:
             added = densify(
                 self.map, view, self.camera, self.config.densify, self._embedding_image(view), missing
             )
+            self.map.anchor_newest(added, pending.position)
             pruned = self.map.enforce_budget(self.config.max_gaussians)
         mapping = None
         if is_keyframe or self.config.mapping.frames == "all":
@@ -309,6 +329,8 @@ class SlamSystem:
         if is_keyframe:
             self.keyframes.append(view)
         self.history.world_to_camera[pending.position] = view.world_to_camera.cpu()  # bundle adjustment
+        if is_keyframe and self.config.loops.enabled:
+            self._close_loops(view)
         seconds = pending.seconds + time.perf_counter() - started
         return FrameResult(
             index=view.frame_index, camera_to_world=invert_pose(view.world_to_camera).numpy(),
@@ -316,10 +338,21 @@ class SlamSystem:
             seconds=seconds, keyframe=is_keyframe, sections=clocks.sections(tracking, mapping, seconds),
         )  # fmt: skip
 
+    def _tracking_poses(self) -> tuple[Tensor, Tensor | None]:  # world-to-camera [4, 4] each
+        """The last two poses as tracking reads them: the history, except a pose a loop correction changed
+        since (`tracked_poses`); None when only one frame was processed."""
+        with self._history_lock:
+            poses = self.history.world_to_camera
+            last = len(poses) - 1
+            previous = self.tracked_poses.get(last, poses[last])
+            before = self.tracked_poses.get(last - 1, poses[last - 1]) if last >= 1 else None
+        return previous, before
+
     def _predicted_pose(self) -> Tensor:  # [4, 4] world-to-camera of the constant-velocity model
-        previous = invert_pose(self.history.world_to_camera[-1])
-        before = invert_pose(self.history.world_to_camera[-2]) if self.frames_processed >= 2 else None
-        return invert_pose(constant_velocity(previous, before))
+        previous, before = self._tracking_poses()
+        return invert_pose(
+            constant_velocity(invert_pose(previous), None if before is None else invert_pose(before))
+        )
 
     def _track(self, view: Keyframe, initial: Tensor, snapshot: FrozenMap | None) -> TrackingResult:
         target = TrackingTarget(view.color, view.depth)
@@ -331,7 +364,7 @@ class SlamSystem:
         rendering = frozen.clock.seconds
         start = initial
         if config.zero_velocity_fallback:
-            candidates = [initial, self.history.world_to_camera[-1]]
+            candidates = [initial, self._tracking_poses()[0]]
             start = best_start(frozen, target, self.camera, candidates, config, self.backend)
         try:
             result = track(frozen, target, self.camera, start, config, self.backend, self.odometry_reference)
@@ -380,6 +413,35 @@ class SlamSystem:
                 self.history.world_to_camera[at] = adjusted_view.world_to_camera.cpu()
         with clocks.densify_prune.timed():
             return prune(self.map, config.prune, self.scene_radius), stats
+
+    def _close_loops(self, view: Keyframe) -> None:
+        """Loops to the newest keyframe `view`: on an accepted one, correct the keyframes, the trajectory and
+        the map (module docstring), then refine the map over the keyframes for `loops.refine_iterations`."""
+        at = {index: position for position, index in enumerate(self.history.frame_indices)}
+        positions = [at[kf.frame_index] for kf in self.keyframes]
+        corrections = self.loops.add_keyframe(self.keyframes, positions, self.generator)
+        if corrections is None:
+            return
+        for keyframe, correction in zip(self.keyframes, corrections, strict=True):
+            keyframe.world_to_camera = keyframe.world_to_camera @ invert_pose(correction).to(
+                keyframe.world_to_camera
+            )
+        newest = positions[-1]
+        per_frame = frame_corrections(positions, corrections, newest + 1)
+        with self._history_lock:
+            poses = self.history.world_to_camera
+            if newest >= 1:
+                self.tracked_poses[newest - 1] = poses[newest - 1]
+            for position in range(newest):
+                poses[position] = poses[position] @ invert_pose(per_frame[position])
+        self.map.move_means(move_points(self.map.means.detach(), self.map.anchors, per_frame))
+        config = self.config
+        if config.loops.refine_iterations > 0:
+            optimize_map(
+                self.map, self.keyframes, self.camera, config.mapping, config.loops.refine_iterations,
+                self.generator, semantic_loss=self.semantic_loss, semantic_weight=config.semantics.weight,
+                decoder_optimizer=self.decoder_optimizer, frame_index=view.frame_index, backend=self.backend,
+            )  # fmt: skip
 
     @staticmethod
     def _adjusted_views(views: list[Keyframe]) -> list[int]:
@@ -529,6 +591,7 @@ class SlamSystem:
             "odometry_reference": None if self.odometry_reference is None else {
                 k: v.cpu() for k, v in asdict(self.odometry_reference).items()
             },
+            "loops": {**self.loops.state_dict(), "tracked_poses": dict(self.tracked_poses)},
         }  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
@@ -561,6 +624,12 @@ class SlamSystem:
         self.odometry_reference = None if reference is None else OdometryReference(
             **{k: v.to(self.device) for k, v in reference.items()}
         )  # fmt: skip
+        loops = state.get("loops")  # absent before loop closure: an empty graph
+        self.loops = LoopCloser(self.config.loops, self.camera)
+        self.tracked_poses = {}
+        if loops is not None:
+            self.loops.load_state_dict(loops)
+            self.tracked_poses = {int(k): v.double().clone() for k, v in loops["tracked_poses"].items()}
 
 
 class _ProcessedViews(SequenceOf[Keyframe]):

@@ -117,21 +117,22 @@ def test_descriptor_prefers_the_same_place(room, path) -> None:
 def test_candidates_are_old_similar_and_plausible(room, path) -> None:
     camera = synth_camera(80, 60)
     config = LoopConfig(min_gap=2, min_frame_gap=2, max_candidates=1)
-    c2w = [path[0], path[0] @ twist(0.04, 0, 0, 0, 0, 0).numpy(), path[140], path[2], path[0]]
+    query = path[0]
+    # 0: 4 cm away (plausible), 1: the very same view but believed 2 m away (a look-alike), 2: the other
+    # side of the room (not similar), 3: too recent, 4: the query
+    c2w = [query @ twist(0.04, 0, 0, 0, 0, 0).numpy(), query, path[140], query, query]
     positions = [0, 10, 20, 30, 40]
     views = [view(room, pose, camera) for pose in c2w]
     descriptors = torch.stack([keyframe_descriptor(color, depth, 16) for color, depth in views])
     estimates = [torch.from_numpy(pose) for pose in c2w]
-    estimates[1] = estimates[1] @ twist(2.0, 0, 0, 0, 0, 0)  # keyframe 1 believed 2 m away
+    estimates[1] = estimates[1] @ twist(2.0, 0, 0, 0, 0, 0)
     world_to_camera = torch.stack([invert_pose(pose) for pose in estimates])
     points = sample_points(views[-1][1], estimates[-1], camera, 400, torch.Generator().manual_seed(0))
     candidates = select_candidates(descriptors, positions, world_to_camera, points, camera, config)
-    by_keyframe = {candidate.keyframe: candidate for candidate in candidates}
-    assert 3 not in by_keyframe  # only 1 keyframe newer than it: not old enough
-    assert by_keyframe[0].reason is None and torch.allclose(by_keyframe[0].initial, EYE)
-    assert by_keyframe[1].reason == "cameras 2.04 m apart > 1 m"
-    assert 2 not in by_keyframe or by_keyframe[2].reason is not None
-    assert candidates[0].similarity == max(c.similarity for c in candidates)
+    assert [c.keyframe for c in candidates] == [1, 0]  # the more similar look-alike is reported first
+    assert candidates[0].reason == "cameras 2.00 m apart > 1 m" and candidates[0].similarity > 0.999
+    assert candidates[1].reason is None and candidates[1].similarity > config.min_similarity
+    assert torch.allclose(candidates[1].initial, invert_pose(twist(0.04, 0, 0, 0, 0, 0)))
 
 
 # ----- the pose graph --------------------------------------------------------------------------------------
@@ -257,7 +258,7 @@ def test_loop_closer_state_round_trips(room, path) -> None:
         corrections = closer.add_keyframe(keyframes, [10 * k for k in range(len(keyframes))], generator)
     accepted = {(d.query_frame, d.match_frame) for d in closer.decisions if d.accepted}
     assert accepted == {(30, 0), (30, 10)}  # both overlap the view that drifted by 3 cm and 1 degree
-    assert corrections is not None and torch.allclose(corrections[-1], EYE, atol=1e-6)  # the newest is held
+    assert corrections is not None and torch.equal(corrections[-1], EYE)  # the newest is held
     corrected = [corrections[k] @ invert_pose(kf.world_to_camera) for k, kf in enumerate(keyframes)]
     metres, radians = pose_distance(
         invert_pose(corrected[0]) @ corrected[3], torch.from_numpy(np.linalg.inv(c2w[0]) @ c2w[3])
@@ -290,3 +291,131 @@ def test_config_section_validates() -> None:
         LoopConfig(min_gap=0)
     with pytest.raises(ConfigError, match="loops.robust_kernel"):
         override(SlamConfig(), {"loops": {"robust_kernel": "l2"}})
+
+
+# ----- the SLAM loop ---------------------------------------------------------------------------------------
+E2E_WIDTH, E2E_HEIGHT = 64, 48
+E2E = {
+    "mapping": {"iterations": 12, "first_frame_iterations": 40}, "keyframes": {"every": 2, "window": 4},
+    "semantics": {"codec": "none"},
+    "loops": {"enabled": True, "min_gap": 3, "min_frame_gap": 6, "refine_iterations": 5},
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def return_trip(room) -> list:
+    """Out 28 cm along the synthetic path and back to the start (4 cm per frame): the way back revisits."""
+    from slam.data import Frame
+
+    camera = synth_camera(E2E_WIDTH, E2E_HEIGHT)
+    poses = camera_path(16, 0)
+    order = [*range(0, 16, 2), *range(12, -1, -2)]
+    frames = []
+    for i, k in enumerate(order):
+        color, depth = view(room, poses[k], camera)
+        pose = torch.from_numpy(poses[k])
+        frames.append(Frame(i, i / 30.0, color.contiguous(), depth, semantics=None, pose=pose))
+    return frames
+
+
+def loop_system():
+    from slam.system import SlamSystem
+
+    return SlamSystem(override(SlamConfig(), E2E), synth_camera(E2E_WIDTH, E2E_HEIGHT))
+
+
+def test_slam_with_loops_closes_the_return_trip_and_resumes_exactly(return_trip) -> None:
+    from slam.metrics.ate import ate
+
+    system = loop_system()
+    saved = None
+    for frame in return_trip:
+        system.process(frame)
+        if saved is None and system.tracked_poses:  # just after the first correction
+            saved = _saved(system.state_dict())
+            resume_at = system.frames_processed
+    accepted = [d for d in system.loops.decisions if d.accepted]
+    assert accepted and all(d.query_frame - d.match_frame >= 6 for d in system.loops.decisions)
+    assert all(d.inlier_fraction >= 0.5 for d in accepted)
+    # keyframes and the trajectory agree after the corrections
+    for keyframe in system.keyframes:
+        at = system.history.frame_indices.index(keyframe.frame_index)
+        assert torch.equal(keyframe.world_to_camera.cpu(), system.history.world_to_camera[at])
+    trajectory = system.trajectory()
+    assert np.isfinite(trajectory.poses).all()
+    gt = np.stack([frame.pose.numpy() for frame in return_trip])
+    # 1.22 cm (1.72 cm with loops off). Holding the newest keyframe moves the start off its GT pose; ATE
+    # aligns the trajectories (and SplaTAM's variant expresses them relative to the first pose).
+    assert ate(trajectory.positions, gt[:, :3, 3], "se3").rmse_m < 0.015
+    assert int(system.map.anchors.max()) <= len(return_trip) - 1 and len(system.map.anchors) == len(
+        system.map
+    )
+
+    restored = loop_system()
+    restored.load_state_dict(torch.load(saved, weights_only=True))
+    assert restored.tracked_poses and len(restored.loops.loops) >= 1
+    for frame in return_trip[resume_at:]:
+        restored.process(frame)
+    assert np.array_equal(restored.trajectory().poses, trajectory.poses)
+    assert torch.equal(restored.map.means, system.map.means)
+    assert [d.reason for d in restored.loops.decisions] == [d.reason for d in system.loops.decisions]
+
+
+def test_concurrent_loop_closure_is_reproducible(return_trip) -> None:
+    from slam.pipeline import FramePipeline
+
+    runs = []
+    for _ in range(2):
+        system = loop_system()
+        pipeline = FramePipeline(system, concurrent=True)
+        try:
+            for frame in return_trip:
+                pipeline.push(frame)
+            pipeline.flush()
+        finally:
+            pipeline.close()
+        assert any(d.accepted for d in system.loops.decisions)
+        runs.append(system.trajectory().poses)
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_trajectory_plot_marks_the_loops(tmp_path) -> None:
+    from slam.visualize import trajectory_figure, write_trajectory_plot
+
+    c2w = square().numpy()
+    write_trajectory_plot(tmp_path / "trajectory.png", c2w, c2w, "se3", loops=[(0, 40), (5, 35)])
+    assert (tmp_path / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    positions = c2w[:, :3, 3]
+    figure = trajectory_figure(positions, positions, "title", [(0, 40), (5, 35)])
+    lines = figure.axes[0].get_lines()
+    loops = [line for line in lines if line.get_color() == "tab:blue"]
+    assert len(loops) == 2 and loops[0].get_label() == "loop closures (2)"
+    assert np.allclose(loops[1].get_xydata(), positions[[5, 35]][:, :2])
+
+
+@pytest.mark.slow
+def test_run_on_a_closed_lap_writes_consistent_loops(tmp_path) -> None:
+    """`slam synth --path loop --depth-noise 1` then `slam run` with loops on: loops.json agrees with the
+    trajectory and the plot is written."""
+    import json
+
+    from slam.runner import LOOPS, RunSettings, execute_run
+    from slam.synth import SynthConfig, write_scene
+
+    scene = tmp_path / "scene"
+    synth = SynthConfig(seed=0, frames=60, resolution=(64, 48), path="loop", depth_noise=1.0)
+    write_scene(scene, synth, overwrite=True, progress=False)
+    changes = {**E2E, "loops": {"enabled": True}}  # the default gaps: 10 keyframes, 30 frames
+    config = override(override(SlamConfig(), changes), {"mapping": {"final_iterations": 20}})
+    settings = RunSettings(data=scene, checkpoint_every=25, eval_every=10, concurrent=True)
+    out = tmp_path / "run"
+    assert execute_run(config, settings, out, progress=False) == 0
+    document = json.loads((out / LOOPS).read_text())
+    lines = (out / "trajectory.txt").read_text().splitlines()
+    frames = [line for line in lines if line and not line.startswith("#")]
+    assert document["accepted"] == sum(c["accepted"] for c in document["candidates"]) >= 1
+    for candidate in document["candidates"]:
+        assert 0 <= candidate["match_position"] < candidate["query_position"] < len(frames)
+        assert candidate["query_position"] - candidate["match_position"] >= 30
+        assert len(candidate["relative"]) == 4 and candidate["reason"]
+    assert (out / "trajectory.png").exists() and (out / "metrics.json").exists()
