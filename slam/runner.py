@@ -6,7 +6,8 @@
 
 The output folder receives `config.yaml` at the start, `checkpoint.pt` (and a partial `trajectory.txt`)
 every `checkpoint_every` frames and on Ctrl-C, and at the end `trajectory.txt`, `map.ply`, `renders/`,
-`trajectory.png`, the final checkpoint and, last, `metrics.json`: its presence marks a finished run.
+`trajectory.png`, with loop closure on `loops.json` (every verified or rejected loop candidate, see
+`loops_document`), the final checkpoint and, last, `metrics.json`: its presence marks a finished run.
 
 A preset or config file is a partial `SlamConfig` (see slam/config.py) plus an optional `run:` section for
 what SlamConfig has no place for (RUN_KEYS). `config.yaml` of a run is such a file, so
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import statistics
@@ -54,6 +56,7 @@ CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.json"
 CONFIG = "config.yaml"
 TRAJECTORY = "trajectory.txt"
+LOOPS = "loops.json"
 SCENE_DIR = "scene"  # where the synthetic scene goes when no --data is given
 SYNTHETIC_PRESET = "synthetic"
 # Preset used when --config is absent, by detected dataset format ("folder": the SlamConfig defaults).
@@ -546,12 +549,34 @@ def _write_outputs(
         out / "renders", system, sequence, codec, positions, backend=backend, depth_scale=depth_scale
     )
     alignment = str(metrics["ate_alignment"])
-    write_trajectory_plot(out / "trajectory.png", trajectory.poses, sequence.gt_poses(), alignment)
+    loops = [d for d in system.loops.decisions if d.accepted]
+    write_trajectory_plot(
+        out / "trajectory.png", trajectory.poses, sequence.gt_poses(), alignment,
+        loops=[(d.match_position, d.query_position) for d in loops],
+    )  # fmt: skip
+    if system.config.loops.enabled:
+        atomic_write_text(out / LOOPS, json.dumps(loops_document(system), indent=2, allow_nan=False) + "\n")
     metrics["time_s"] = add_sections(metrics["time_s"], {"evaluation": time.perf_counter() - started})
     with atomic_open(out / METRICS, "w") as f:
         json.dump(metrics, f, indent=2, allow_nan=False)
         f.write("\n")
     return metrics
+
+
+def loops_document(system: SlamSystem) -> dict[str, Any]:
+    """loops.json: every loop candidate of the run in the order examined, each with the dataset frame
+    indices and trajectory positions of the current keyframe ("query") and the older one ("match"), the
+    descriptor similarity, the relative pose (query camera in the match camera's frame, 4x4 row-major: the
+    registration's, or the estimates' for a candidate rejected before registration), the inlier fraction
+    and RMSE (null when not registered), accepted or not, and the reason."""
+    decisions = [decision.to_json() for decision in system.loops.decisions]
+    for decision in decisions:  # JSON has no infinity: an RMSE without inliers is null
+        if decision["rmse_m"] is not None and not math.isfinite(decision["rmse_m"]):
+            decision["rmse_m"] = None
+    return {
+        "accepted": sum(decision["accepted"] for decision in decisions),
+        "candidates": decisions,
+    }
 
 
 SUMMARY_KEYS = (
@@ -604,6 +629,7 @@ def ensure_not_upsampled(resolution: tuple[int, int], native: tuple[int, int]) -
 __all__ = [
     "CHECKPOINT",
     "CONFIG",
+    "LOOPS",
     "METRICS",
     "PRESET_BY_FORMAT",
     "REFINED",
@@ -616,6 +642,7 @@ __all__ = [
     "execute_run",
     "format_summary",
     "load_run_config",
+    "loops_document",
     "restore_refined",
     "resolve_preset",
     "resolve_tree",

@@ -8,14 +8,15 @@ Per rendered frame (file names use the dataset's frame index, e.g. frame_000123)
     frame_000123_depth.png             rendered depth | ground truth on one colour scale, and |error|
     frame_000123_semantic_level{l}.png rendered level-l nodes | ground truth, legend of the classes shown
 and once per tree level `legend_level{l}.png` with every node of the level (the same colours,
-`slam.semantics.palette`). All PNGs are written atomically with matplotlib's Agg backend (no display needed).
+`slam.semantics.palette`). The trajectory plot marks accepted loop closures with a line between the two
+positions. All PNGs are written atomically with matplotlib's Agg backend (no display needed).
 """
 
 from __future__ import annotations
 
 import io
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -30,7 +31,7 @@ from slam.evaluation import FrameRender, FrameSource, frame_renders, ground_trut
 from slam.metrics.alignment import AlignmentError
 from slam.metrics.ate import ate
 from slam.metrics.image import psnr
-from slam.metrics.plot import plot_trajectories
+from slam.metrics.plot import AXIS_NAMES, top_down_axes
 from slam.semantics import Hierarchy, SemanticCodec
 from slam.semantics.palette import colorize, hierarchy_palettes, legend_image, write_png
 from slam.system import SlamSystem
@@ -220,13 +221,14 @@ def write_trajectory_plot(
     est_c2w: np.ndarray,  # [N, 4, 4] estimated camera-to-world
     gt_c2w: np.ndarray | None,  # [N, 4, 4] ground truth of the same frames, None without GT
     alignment: str = "se3",
+    loops: Sequence[tuple[int, int]] = (),  # (match, query) trajectory positions of accepted loops
 ) -> None:
     """Top-down PNG of the estimate against the ground truth, the estimate aligned onto it as ATE is computed
     (`alignment` "se3" for RGB-D, "sim3" for monocular runs); without ground truth (or with too few poses to
-    align) the estimate as it is."""
+    align) the estimate as it is. Each loop is a line between its two estimated positions."""
     est = np.asarray(est_c2w, dtype=np.float64)[:, :3, 3]
     if gt_c2w is None:
-        plot_trajectories(path, None, est, f"{len(est)} poses (no ground truth)")
+        save_figure(Path(path), trajectory_figure(None, est, f"{len(est)} poses (no ground truth)", loops))
         return
     gt = np.asarray(gt_c2w, dtype=np.float64)[:, :3, 3]
     if gt.shape != est.shape:
@@ -241,4 +243,36 @@ def write_trajectory_plot(
     except AlignmentError as exc:
         aligned = est
         title = f"{len(est)} poses, not aligned ({exc})"
-    plot_trajectories(path, gt, aligned, title)
+    save_figure(Path(path), trajectory_figure(gt, aligned, title, loops))
+
+
+def trajectory_figure(
+    gt: np.ndarray | None,  # [N, 3] metres, or None to plot the estimate alone
+    est: np.ndarray,  # [N, 3] metres, already aligned to the ground truth
+    title: str,
+    loops: Sequence[tuple[int, int]] = (),  # pairs of positions in `est`
+) -> Figure:
+    """Both trajectories on the two axes of largest ground-truth extent (of the estimate's without ground
+    truth), as slam.metrics.plot draws them, plus the loop closures."""
+    a, b = top_down_axes(est if gt is None else gt)
+    figure = Figure(figsize=(6.4, 5.6), dpi=120)
+    FigureCanvasAgg(figure)
+    ax = figure.subplots()
+    label = "estimate" if gt is None else "estimate (aligned)"
+    if gt is not None:
+        ax.plot(gt[:, a], gt[:, b], "-", color="0.25", lw=1.5, label="ground truth")
+    ax.plot(est[:, a], est[:, b], "-", color="tab:red", lw=1.0, label=label)
+    start = est if gt is None else gt
+    ax.plot(start[:1, a], start[:1, b], "o", color="tab:red" if gt is None else "0.25", ms=5, label="start")
+    for k, (match, query) in enumerate(loops):
+        pair = est[[match, query]]
+        ax.plot(pair[:, a], pair[:, b], "-", color="tab:blue", lw=0.8, alpha=0.7,
+                label=f"loop closures ({len(loops)})" if k == 0 else None)  # fmt: skip
+    ax.set_xlabel(f"{AXIS_NAMES[a]} (m)")
+    ax.set_ylabel(f"{AXIS_NAMES[b]} (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, lw=0.4, alpha=0.5)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title, fontsize=9)
+    figure.tight_layout()
+    return figure
