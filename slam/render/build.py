@@ -9,6 +9,11 @@ instead of loading a stale library. Environment variables:
   machines with different CPUs; the flag is part of the hash);
 - ``CXX``: the compiler torch uses (default ``c++``).
 
+torch runs whichever `ninja` is first on PATH, and two ninja versions disagree about the build log, so
+processes with different PATHs (inside and outside a virtual environment) would rebuild the shared folder
+in turn on every load. The ninja next to the interpreter (the `ninja` dependency) is preferred, and the
+ninja used is part of the hash.
+
 torch guards its build folder with a ``lock`` file that a killed build leaves behind, after which every
 later build waits forever. Builds here are serialised by an ``fcntl`` lock (released by the OS when its
 holder dies), and the torch lock file is removed while holding it, so a stale one cannot block.
@@ -22,6 +27,7 @@ import fcntl
 import hashlib
 import os
 import platform
+import shutil
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -66,13 +72,32 @@ def compiler() -> str:
     return os.environ.get("CXX", "c++")
 
 
+def ninja_path() -> str:
+    """The ninja torch will run: the interpreter's own (pip's `ninja`) when present, else PATH's."""
+    beside = Path(sys.executable).parent / "ninja"
+    return str(beside) if beside.is_file() else (shutil.which("ninja") or "ninja")
+
+
+@contextmanager
+def ninja_first_on_path() -> Iterator[None]:
+    """PATH with `ninja_path()`'s folder first while torch builds."""
+    folder = str(Path(ninja_path()).parent)
+    saved = os.environ.get("PATH", "")
+    os.environ["PATH"] = os.pathsep.join([folder, saved]) if saved else folder
+    try:
+        yield
+    finally:
+        os.environ["PATH"] = saved
+
+
 def build_key() -> str:
-    """Hash of everything that changes the compiled library."""
+    """Hash of everything that changes the compiled library (and of the ninja that builds it)."""
     digest = hashlib.sha256()
     for path in source_files():
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
-    for part in (torch.__version__, sys.version, platform.machine(), compiler(), *compiler_flags()):
+    parts = (torch.__version__, sys.version, platform.machine(), compiler(), ninja_path(), *compiler_flags())
+    for part in parts:
         digest.update(b"\0" + part.encode())
     return digest.hexdigest()[:16]
 
@@ -106,7 +131,7 @@ def _build(directory: Path) -> ModuleType:
     already_built = any(directory.glob(f"{EXTENSION_NAME}*.so"))
     if not already_built:
         print(f"slam: compiling the CPU rasteriser into {directory} (once, about a minute)", file=sys.stderr)
-    with exclusive_build(directory):
+    with exclusive_build(directory), ninja_first_on_path():
         return cpp_extension.load(
             name=EXTENSION_NAME,
             sources=[str(p) for p in source_files() if p.suffix == ".cpp"],
