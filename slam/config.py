@@ -397,8 +397,10 @@ class LoopConfig:
     """Accept a loop only if at least this fraction of the current keyframe's valid pixels are inliers:
     views of different places do not overlap in 3-D. Planar walls and floors alone make ~20 % of a
     synthetic room view's pixels inliers for a wrong pose; true loops measured ~90 % (tests/test_loops.py)."""
-    max_rmse_m: float = 0.01
-    """... and if the inliers' RMS point-to-plane distance is below this."""
+    max_rmse_m: float = 0.015
+    """... and if the inliers' RMS point-to-plane distance is below this. Residuals spread evenly over
+    +-inlier_distance_m give 1.15 cm; true loops measured 3-4 mm on clean synthetic depth and 9.6 mm with
+    `slam synth --depth-noise 1` (Kinect axial noise) at 64x48."""
     max_correction_m: float = 0.3
     """... and if the registration moved the relative pose of the current estimates by at most this much:
     a larger jump means the initial pose was wrong, and ICP converged to a local minimum or a look-alike."""
@@ -441,6 +443,25 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
+class ExposureConfig:
+    """Per-frame exposure compensation (slam.exposure): observed colour = exp(g) x map colour + b."""
+
+    enabled: bool = False
+    """Estimate (g, b) per frame in tracking (LM only) and refine the keyframes' in mapping; the map keeps
+    the first frame's exposure. Off by default: the synthetic and Replica scenes have fixed exposure."""
+    prior_weight: float = 0.1
+    """Pull of (g, b) towards identity, per pixel (tracking: times the masked pixels; mapping: per view), in
+    the units of the colour loss; small, so real exposure changes are followed."""
+    log_gain_lr: float = 1e-3
+    """Mapping's Adam learning rate of a keyframe's log gain g."""
+    bias_lr: float = 1e-3
+    """Mapping's Adam learning rate of a keyframe's bias b (colour units, 0-1)."""
+
+    def __post_init__(self) -> None:
+        _check_non_negative(self, "prior_weight", "log_gain_lr", "bias_lr")
+
+
+@dataclass(frozen=True)
 class SlamConfig:
     """The whole SLAM loop. Defaults aim at <= 3 s per 160x120 frame on one CPU thread."""
 
@@ -456,6 +477,8 @@ class SlamConfig:
     """Settings of the monocular mode (ignored in rgbd mode)."""
     loops: LoopConfig = field(default_factory=LoopConfig)
     """Loop closure with pose-graph optimisation (RGB-D; off by default)."""
+    exposure: ExposureConfig = field(default_factory=ExposureConfig)
+    """Per-frame exposure compensation (gain and bias; off by default)."""
     max_gaussians: int | None = None
     """Upper bound on the map size; above it the lowest-opacity Gaussians are removed. None: unbounded."""
     backend: Literal["auto", "torch", "cpu", "gsplat"] = "auto"
@@ -470,6 +493,8 @@ class SlamConfig:
         _check_choice(self, "mode", MODES)
         if self.max_gaussians is not None and self.max_gaussians < 1:
             raise ConfigError(f"max_gaussians must be >= 1 or null, got {self.max_gaussians}")
+        if self.exposure.enabled and self.tracking.method != "lm":
+            raise ConfigError("exposure.enabled needs tracking.method: lm (Adam tracking keeps the exposure)")
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)

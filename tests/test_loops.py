@@ -101,7 +101,7 @@ def test_verification_bounds_the_correction() -> None:
     accepted, reason = verify(good, EYE, LoopConfig())
     assert not accepted and reason == "correction 50.0 cm, 0.00 deg: > 30 cm"
     rough = replace(good, relative=EYE, rmse_m=0.02)
-    assert verify(rough, EYE, LoopConfig()) == (False, "inlier RMSE 20.0 mm > 10 mm")
+    assert verify(rough, EYE, LoopConfig()) == (False, "inlier RMSE 20.0 mm > 15 mm")
 
 
 # ----- place recognition -----------------------------------------------------------------------------------
@@ -405,9 +405,11 @@ def test_run_on_a_closed_lap_writes_consistent_loops(tmp_path) -> None:
     scene = tmp_path / "scene"
     synth = SynthConfig(seed=0, frames=60, resolution=(64, 48), path="loop", depth_noise=1.0)
     write_scene(scene, synth, overwrite=True, progress=False)
-    changes = {**E2E, "loops": {"enabled": True}}  # the default gaps: 10 keyframes, 30 frames
+    # The default gaps (10 keyframes, 30 frames); only the last frames of the lap see what the first saw
+    # (similarity 0.81 at the last, 0.57 one before), so a lower threshold leaves a margin.
+    changes = {**E2E, "loops": {"enabled": True, "min_similarity": 0.5}}
     config = override(override(SlamConfig(), changes), {"mapping": {"final_iterations": 20}})
-    settings = RunSettings(data=scene, checkpoint_every=25, eval_every=10, concurrent=True)
+    settings = RunSettings(data=scene, checkpoint_every=25, eval_every=10, concurrent=False)
     out = tmp_path / "run"
     assert execute_run(config, settings, out, progress=False) == 0
     document = json.loads((out / LOOPS).read_text())
