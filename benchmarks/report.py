@@ -1001,7 +1001,7 @@ def renderer_section(ctx: Context) -> Section:
         "",
         f"Forward and forward+backward medians per backend, each (cell, backend) in a fresh process "
         f"({source}). "
-        "The whole grid: `python benchmarks/render.py` (README, Renderer benchmark).",
+        "The whole grid: `python benchmarks/render.py` (docs/benchmarks.md).",
     ]
     return section
 

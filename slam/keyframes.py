@@ -31,6 +31,7 @@ class Keyframe:
     prior: Tensor | None = None  # [1, H, W] monocular: the raw depth prior that `scale_shift` aligns
     scale_shift: ScaleShift | None = None  # monocular with correction: optimised with the map
     depth_supervised: bool = True  # False: `depth` only places Gaussians (monocular without a prior)
+    exposure: Tensor | None = None  # [2] float64 (log gain, bias) of slam.exposure; None: the map's, fixed
 
     def refresh_depth(self) -> None:
         """Re-derive `depth` from the prior after mapping moved its scale and shift."""

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from slam.config import DensifyConfig, MappingConfig, MonoConfig, PruneConfig
+from slam.config import DensifyConfig, ExposureConfig, MappingConfig, MonoConfig, PruneConfig
+from slam.exposure import prior_penalty, to_frame_exposure
 from slam.gaussians import GaussianMap, gaussians_from_pixels
 from slam.keyframes import Keyframe
 from slam.metrics.image import ssim
@@ -95,8 +96,11 @@ def mapping_loss(
     prior_regularizer_weight: float = 0.0,
     generator: torch.Generator | None = None,
     world_to_camera: Tensor | None = None,
+    exposure: Tensor | None = None,
+    exposure_prior: float = 0.0,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """The loss of one view; `world_to_camera` (default: the view's) may carry a pose gradient."""
+    """The loss of one view; `world_to_camera` (default: the view's) may carry a pose gradient, and
+    `exposure` (default: the view's; None: the map's) an exposure gradient, with its prior."""
     semantics = semantic_loss is not None and view.targets is not None
     pose = view.world_to_camera if world_to_camera is None else world_to_camera
     out = gmap.render(camera, pose, semantics=semantics, backend=backend)
@@ -104,10 +108,14 @@ def mapping_loss(
     target = view.depth if view.scale_shift is None else view.scale_shift(view.prior)
     valid = (target[0] > 0) & view.depth_supervised
     depth_term = (out.depth[0] - target[0]).abs()[valid].mean() if bool(valid.any()) else out.depth.sum() * 0
-    l1 = (out.color - view.color).abs().mean()
-    color_term = (1.0 - config.ssim_weight) * l1 + config.ssim_weight * (1.0 - ssim(out.color, view.color))
+    exposure = view.exposure if exposure is None else exposure
+    color = out.color if exposure is None else to_frame_exposure(out.color, exposure)
+    l1 = (color - view.color).abs().mean()
+    color_term = (1.0 - config.ssim_weight) * l1 + config.ssim_weight * (1.0 - ssim(color, view.color))
     total = config.depth_weight * depth_term + config.color_weight * color_term
     parts = {"depth": depth_term.detach(), "color": color_term.detach()}
+    if exposure is not None and exposure.requires_grad:
+        total = total + config.color_weight * prior_penalty(exposure, exposure_prior).to(total)
     if view.scale_shift is not None:
         regularizer = view.scale_shift.regularizer()
         total = total + prior_regularizer_weight * regularizer
@@ -137,16 +145,19 @@ def optimize_map(
     backend: str,
     prior: MonoConfig | None = None,
     adjust_poses: Sequence[int] = (),
+    exposure: ExposureConfig | None = None,
     on_step: Callable[[], None] | None = None,
 ) -> MappingStats:
     """`iterations` Adam steps on the map, each on a random view of `views`; with `prior` (monocular), the
     views' prior scales and shifts are optimised too (Adam state per round) and their depths refreshed.
     The poses of the views at positions `adjust_poses` are optimised with the map (keyframe bundle
-    adjustment, `PoseAdjustment`) and written back to them. `views` is only indexed (and, with `prior` or
-    `adjust_poses`, iterated), so it may build each view when asked for it; `on_step` is called after every
+    adjustment, `PoseAdjustment`) and written back to them; with `exposure`, so are the exposures of the
+    views that have one (`ExposureAdjustment`). `views` is only indexed (and, with `prior`, `adjust_poses`
+    or `exposure`, iterated), so it may build each view when asked for it; `on_step` is called after every
     step (progress bars)."""
     started = time.perf_counter()
     poses = PoseAdjustment.of(views, adjust_poses, config) if adjust_poses else None
+    lights = ExposureAdjustment.of(views, exposure) if exposure is not None else None
     sums: dict[str, float] = {}
     aligned = [] if prior is None else [view for view in views if view.scale_shift is not None]
     prior_optimizer = None
@@ -163,6 +174,8 @@ def optimize_map(
             gmap, view, camera, config, semantic_loss, semantic_weight, iteration, backend,
             prior_regularizer_weight=regularizer_weight, generator=generator,
             world_to_camera=None if poses is None else poses.pose(pick, view),
+            exposure=None if lights is None else lights.exposure(pick),
+            exposure_prior=0.0 if exposure is None else exposure.prior_weight,
         )  # fmt: skip
         if not torch.isfinite(loss):
             terms = ", ".join(f"{k}={float(v):.4g}" for k, v in parts.items())
@@ -172,14 +185,16 @@ def optimize_map(
             )
         gmap.zero_grad()
         pose_optimizer = None if poses is None else poses.optimizer
-        for optimizer in (decoder_optimizer, prior_optimizer, pose_optimizer):
+        exposure_optimizer = None if lights is None else lights.optimizer
+        optimizers = (decoder_optimizer, prior_optimizer, pose_optimizer, exposure_optimizer)
+        for optimizer in optimizers:
             if optimizer is not None:
                 optimizer.zero_grad(set_to_none=True)
         tock = time.perf_counter()
         loss.backward()
         stepped = time.perf_counter()
         gmap.step()
-        for optimizer in (decoder_optimizer, prior_optimizer, pose_optimizer):
+        for optimizer in optimizers:
             if optimizer is not None:
                 optimizer.step()
         forward, backward = forward + tock - tick, backward + stepped - tock
@@ -192,6 +207,8 @@ def optimize_map(
         view.refresh_depth()
     if poses is not None:
         poses.write_back(views)
+    if lights is not None:
+        lights.write_back(views)
     losses = {key: value / max(iterations, 1) for key, value in sums.items()}
     return MappingStats(
         iterations, time.perf_counter() - started, losses, forward_seconds=forward, backward_seconds=backward,
@@ -226,6 +243,35 @@ class PoseAdjustment:
         with torch.no_grad():
             for position in self.initial:
                 views[position].world_to_camera = self.pose(position, views[position]).detach().clone()
+
+
+class ExposureAdjustment:
+    """The exposures (log gain, bias) of the views that carry one, optimised by Adam next to the map in one
+    round at `log_gain_lr` and `bias_lr` (fresh state per round); views without one keep the map's exposure
+    and hold its gauge."""
+
+    def __init__(self, initial: dict[int, Tensor], config: ExposureConfig) -> None:  # position -> [2]
+        self.gain = {p: value[:1].detach().clone().requires_grad_(True) for p, value in initial.items()}
+        self.bias = {p: value[1:].detach().clone().requires_grad_(True) for p, value in initial.items()}
+        self.optimizer = None if not initial else torch.optim.Adam([
+            {"params": list(self.gain.values()), "lr": config.log_gain_lr},
+            {"params": list(self.bias.values()), "lr": config.bias_lr},
+        ])  # fmt: skip
+
+    @classmethod
+    def of(cls, views: Sequence[Keyframe], config: ExposureConfig) -> ExposureAdjustment:
+        initial = {p: view.exposure for p, view in enumerate(views) if view.exposure is not None}
+        return cls(initial, config)
+
+    def exposure(self, position: int) -> Tensor | None:  # [2], None: the map's exposure
+        if position not in self.gain:
+            return None
+        return torch.cat([self.gain[position], self.bias[position]])
+
+    def write_back(self, views: Sequence[Keyframe]) -> None:
+        with torch.no_grad():
+            for position in self.gain:
+                views[position].exposure = self.exposure(position).detach().clone()
 
 
 def prune(gmap: GaussianMap, config: PruneConfig, scene_radius: float) -> int:

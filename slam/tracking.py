@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from slam.config import TrackingConfig
+from slam.exposure import exposure_jacobian, prior_penalty, to_map_exposure
 from slam.pose import invert_pose, point_twist_jacobian, se3_exp
 from slam.render import Camera, check_gaussians, rasterize, rasterize_pose_jacobian
 from slam.timing import Stopwatch
@@ -50,6 +51,7 @@ class TrackingResult:
     seconds: float
     mask_pixels: int  # pixels in M at the initial pose; 0 means the map does not cover the frame
     render_seconds: float = 0.0  # of `seconds`, in render passes (the rest: residuals and the LM solve)
+    exposure: Tensor | None = None  # [2] float64 (log gain, bias) found with the pose; None: not estimated
 
 
 @dataclass(frozen=True)
@@ -294,10 +296,16 @@ def track(
     config: TrackingConfig,
     backend: str = "auto",
     odometry: OdometryReference | None = None,
+    exposure: Tensor | None = None,  # [2] start (log gain, bias); None: the exposure is not estimated
+    exposure_prior: float = 0.0,
 ) -> TrackingResult:
     """Optimise the pose of one frame; the method is `config.method`, coarse to fine when
     `config.coarse_levels` > 0. With `odometry` (and `config.odometry_weight` > 0) the loss adds the
-    frame-to-frame term of `odometry_residuals` at full resolution."""
+    frame-to-frame term of `odometry_residuals` at full resolution. With `exposure` (LM only) the frame's
+    exposure (slam.exposure) is estimated with the pose at full resolution, with the prior
+    `exposure_prior` / 2 |e|^2 per masked pixel; the frame-to-frame term compares raw colours."""
+    if exposure is not None and config.method != "lm":
+        raise ValueError("exposure estimation needs tracking.method 'lm'")
     term = None
     if odometry is not None and config.odometry_weight > 0.0:
         term = OdometryTerm.of(odometry, smoothed(target, config.odometry_smoothing))
@@ -307,7 +315,7 @@ def track(
     pose, iterations, renders, coarse_initial_loss = initial, 0, 0, None
     for level in range(config.coarse_levels, 0, -1):
         small_map, small_target, small_camera = coarser(frozen, target, camera, 2**level)
-        pose, _, level_initial_loss, level_iterations, level_renders, _ = optimise(
+        pose, _, level_initial_loss, level_iterations, level_renders, _, _ = optimise(
             small_map, small_target, small_camera, pose, config, backend, None
         )
         iterations, renders = iterations + level_iterations, renders + level_renders
@@ -316,15 +324,16 @@ def track(
             image, alpha = frozen.render(initial, camera, backend)
         coarse_initial_loss = float(tracking_loss(image, alpha, target, config))
         renders += 1
-    pose, loss, initial_loss, level_iterations, level_renders, mask_pixels = optimise(
-        frozen, target, camera, pose, config, backend, term
+    extra = {} if exposure is None else {"exposure": exposure, "exposure_prior": exposure_prior}
+    pose, loss, initial_loss, level_iterations, level_renders, mask_pixels, estimated = optimise(
+        frozen, target, camera, pose, config, backend, term, **extra
     )
     iterations, renders = iterations + level_iterations, renders + level_renders
     if not torch.isfinite(pose).all():
         raise FloatingPointError("tracking produced a non-finite pose")
     return TrackingResult(
         pose, loss, initial_loss if coarse_initial_loss is None else coarse_initial_loss, iterations,
-        renders, time.perf_counter() - started, mask_pixels, frozen.clock.seconds - rendering,
+        renders, time.perf_counter() - started, mask_pixels, frozen.clock.seconds - rendering, estimated,
     )  # fmt: skip
 
 
@@ -376,7 +385,7 @@ def coarser(
 def _track_adam(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
     backend: str, odometry: OdometryTerm | None,
-) -> tuple[Tensor, float, float, int, int, int]:  # fmt: skip
+) -> tuple[Tensor, float, float, int, int, int, None]:  # fmt: skip
     rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     optimizer = torch.optim.Adam(
@@ -408,7 +417,8 @@ def _track_adam(
         optimizer.step()
     iterations = config.adam_iterations if mask_pixels else 1
     initial_loss = 0.0 if initial_loss is None else initial_loss
-    return best_pose, (best_loss if mask_pixels else 0.0), initial_loss, iterations, iterations, mask_pixels
+    best_loss = best_loss if mask_pixels else 0.0
+    return best_pose, best_loss, initial_loss, iterations, iterations, mask_pixels, None
 
 
 @dataclass(frozen=True)
@@ -420,6 +430,7 @@ class _Evaluation:
     odometry: Tensor  # [4, P] weighted odometry residuals (P = 0 without the term)
     valid: Tensor  # [P] bool
     jacobian: Tensor | None  # [H', W', 4, 6] d residuals / d twist on the stride grid (analytic only)
+    seen_color: Tensor  # [3, H, W] the observed colour the residuals compare with (in the map's exposure)
 
     def loss_on(self, mask: Tensor, valid: Tensor) -> float:
         """The L1 loss on given pixels and odometry points (those of another evaluation)."""
@@ -448,21 +459,25 @@ def residual_jacobian(
 
 def _track_lm(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
-    backend: str, odometry: OdometryTerm | None,
-) -> tuple[Tensor, float, float, int, int, int]:  # fmt: skip
+    backend: str, odometry: OdometryTerm | None, exposure: Tensor | None = None, exposure_prior: float = 0.0,
+) -> tuple[Tensor, float, float, int, int, int, Tensor | None]:  # fmt: skip
+    """LM on the twist, and on the exposure e = (log gain, bias) too when `exposure` (its start) is given:
+    the colour residuals then compare the render with the observed colour in the map's exposure."""
     analytic = config.jacobian == "analytic"
     stride = config.jacobian_stride if analytic else 1
+    dof = 6 if exposure is None else 8
 
-    def evaluate(pose: Tensor, with_jacobian: bool) -> _Evaluation:
+    def evaluate(pose: Tensor, light: Tensor | None, with_jacobian: bool) -> _Evaluation:
         if analytic and with_jacobian:
             image, alpha, *render_jacobian = frozen.render_jacobian(pose, camera, backend, stride)
             jacobian = residual_jacobian(image, alpha, *render_jacobian, stride, config)
         else:
             (image, alpha), jacobian = frozen.render(pose, camera, backend), None
         odometry_residual, valid = odometry_at(pose)
+        seen = target if light is None else TrackingTarget(to_map_exposure(target.color, light), target.depth)
         return _Evaluation(
-            weighted_residuals(image, alpha, target, config), loss_mask(alpha, target, config),
-            odometry_residual, valid, jacobian,
+            weighted_residuals(image, alpha, seen, config), loss_mask(alpha, target, config),
+            odometry_residual, valid, jacobian, seen.color,
         )  # fmt: skip
 
     def odometry_at(pose: Tensor) -> tuple[Tensor, Tensor]:
@@ -475,43 +490,57 @@ def _track_lm(
         step[k] = config.lm_fd_step
         return se3_exp(step) @ pose
 
-    def map_rows(current: _Evaluation, pose: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
-        """(J [6, R], r [R], channel [R]) of the map residuals in the normal equations, and the number of
+    def map_rows(
+        current: _Evaluation, pose: Tensor, light: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor, int]:
+        """(J [dof, R], r [R], channel [R]) of the map residuals in the normal equations, and the number of
         frame pixels one row stands for (stride^2)."""
         if analytic:
             sampled = current.mask[::stride, ::stride]
             r = current.residuals[:, ::stride, ::stride][:, sampled].T  # [M, 4]
             jacobian = current.jacobian[sampled]  # [M, 4, 6]
+            if light is not None:
+                corrected = current.seen_color[:, ::stride, ::stride][:, sampled].T  # [M, 3]
+                rows = exposure_jacobian(corrected, light, config.color_weight).to(jacobian)
+                jacobian = torch.cat([jacobian, rows], dim=2)
             channel = torch.arange(4, device=r.device).repeat(r.shape[0])
-            return jacobian.reshape(-1, 6).T, r.reshape(-1), channel, stride * stride
+            return jacobian.reshape(-1, dof).T, r.reshape(-1), channel, stride * stride
         r = current.residuals[:, current.mask]  # [4, M]
-        jacobian = r.new_empty(6, r.numel(), dtype=torch.float64)
+        jacobian = r.new_empty(dof, r.numel(), dtype=torch.float64)
         for k in range(6):
             image, alpha = frozen.render(perturbed(pose, k), camera, backend)
-            shifted = weighted_residuals(image, alpha, target, config)[:, current.mask]
+            seen = TrackingTarget(current.seen_color, target.depth)
+            shifted = weighted_residuals(image, alpha, seen, config)[:, current.mask]
             jacobian[k] = ((shifted - r).reshape(-1).double()) / config.lm_fd_step
+        if light is not None:  # exact: the render does not depend on the exposure
+            rows = exposure_jacobian(current.seen_color[:, current.mask].T, light, config.color_weight)
+            jacobian[6:] = rows.permute(2, 1, 0).reshape(2, -1).double()
         channel = torch.arange(4, device=r.device).repeat_interleave(r.shape[1])
         return jacobian, r.reshape(-1).double(), channel, 1
 
     def odometry_rows(current: _Evaluation, pose: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         r = current.odometry[:, current.valid]  # [4, P']
+        jacobian = r.new_zeros(dof, r.numel(), dtype=torch.float64)  # no exposure rows: raw colours
         if analytic:
             rows = odometry_jacobian(odometry, pose, camera, config)[current.valid]  # [P', 4, 6]
-            jacobian = rows.permute(1, 0, 2).reshape(-1, 6).T.double()
+            jacobian[:6] = rows.permute(1, 0, 2).reshape(-1, 6).T.double()
         else:
-            jacobian = r.new_empty(6, r.numel(), dtype=torch.float64)
             for k in range(6):  # finite differences: warping points costs no render
                 shifted = odometry_at(perturbed(pose, k))[0][:, current.valid]
                 jacobian[k] = ((shifted - r).reshape(-1).double()) / config.lm_fd_step
         channel = torch.arange(4, device=r.device).repeat_interleave(r.shape[1])
         return jacobian, r.reshape(-1).double(), channel
 
+    def prior_loss(light: Tensor | None, pixels: int) -> float:
+        return 0.0 if light is None else float(prior_penalty(light, exposure_prior)) * pixels
+
     with torch.no_grad():
         pose = initial
-        current = evaluate(pose, with_jacobian=True)
+        light = None if exposure is None else exposure.double().cpu().clone()
+        current = evaluate(pose, light, with_jacobian=True)
         renders, iterations = 1, 0
         mask_pixels = int(current.mask.sum())
-        initial_loss = loss = current.loss_on(current.mask, current.valid)
+        initial_loss = loss = current.loss_on(current.mask, current.valid) + prior_loss(light, mask_pixels)
         # IRLS: Huber thresholds per residual channel (w_color (C - C_gt) x 3, w_depth (D - D_gt)).
         channel_deltas = torch.tensor(
             [config.color_weight * config.lm_huber_color] * 3 + [config.depth_weight * config.lm_huber_depth],
@@ -521,9 +550,9 @@ def _track_lm(
         while iterations < config.lm_iterations and int(current.mask.sum()) >= 6:
             iterations += 1
             if analytic and current.jacobian is None:  # accepted on a retry, evaluated without it
-                current = evaluate(pose, with_jacobian=True)
+                current = evaluate(pose, light, with_jacobian=True)
                 renders += 1
-            jacobian, r, channel, pixels_per_row = map_rows(current, pose)
+            jacobian, r, channel, pixels_per_row = map_rows(current, pose, light)
             if not analytic:
                 renders += 6
             # Normal equations in the residuals' dtype (float32 sums over ~1e5 rows are ample for a step).
@@ -536,20 +565,25 @@ def _track_lm(
                 weights = 1.0 / torch.maximum(r.abs(), deltas)
                 hessian = hessian + (jacobian * weights) @ jacobian.T
                 gradient = gradient + (jacobian * weights) @ r
-            before = current.loss_on(current.mask, current.valid)
+            pixels = int(current.mask.sum())
+            if light is not None:  # the prior exposure_prior / 2 |e|^2 per masked pixel
+                hessian[6:, 6:] += exposure_prior * pixels * torch.eye(2, dtype=hessian.dtype)
+                gradient[6:] += exposure_prior * pixels * light.to(gradient)
+            before = current.loss_on(current.mask, current.valid) + prior_loss(light, pixels)
             accepted = False
             for attempt in range(LM_MAX_REJECTIONS):
                 damped = hessian + torch.diag(damping * torch.diagonal(hessian) + 1e-12)
                 delta = -torch.linalg.solve(damped, gradient).cpu()
                 if float(delta.abs().max()) < config.lm_min_step:
                     break  # converged: the step would not move the camera measurably
-                candidate_pose = se3_exp(delta) @ pose
+                candidate_pose = se3_exp(delta[:6]) @ pose
+                candidate_light = None if light is None else light + delta[6:]
                 # The first trial usually succeeds and carries the next Jacobian; retries after a rejection
                 # render without it, and an accepted retry gets it at the next iteration.
-                candidate = evaluate(candidate_pose, with_jacobian=attempt == 0)
+                candidate = evaluate(candidate_pose, candidate_light, with_jacobian=attempt == 0)
                 renders += 1
                 # Compared on the same pixels: a loss summed over a changing mask would reward shrinking it.
-                after = candidate.loss_on(current.mask, current.valid)
+                after = candidate.loss_on(current.mask, current.valid) + prior_loss(candidate_light, pixels)
                 if not math.isfinite(after):
                     raise FloatingPointError("tracking loss is not finite")
                 if after < before:
@@ -560,8 +594,8 @@ def _track_lm(
             if not accepted:
                 break
             improvement = (before - after) / max(before, 1e-12)
-            pose, current = candidate_pose, candidate
-            loss = current.loss_on(current.mask, current.valid)
+            pose, light, current = candidate_pose, candidate_light, candidate
+            loss = current.loss_on(current.mask, current.valid) + prior_loss(light, int(current.mask.sum()))
             if improvement < config.lm_min_improvement:
                 break
-    return pose, loss, initial_loss, iterations, renders, mask_pixels
+    return pose, loss, initial_loss, iterations, renders, mask_pixels, light

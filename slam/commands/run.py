@@ -87,8 +87,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--depth-prior", default=None, metavar="SOURCE",
         help="mono: none (constant-depth start), simulated (distorted GT depth, for benchmarks), dir:PATH "
-        "(pre-computed depth maps, one per frame) or dust3r (a local checkpoint, see docs/reference.md); "
-        "default none",
+        "(pre-computed depth maps, one per frame) or dust3r (a local checkpoint, see "
+        "docs/slam.md#depth-priors); default none",
     )  # fmt: skip
     parser.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
