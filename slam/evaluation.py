@@ -5,7 +5,8 @@
 Protocol (issue 4, DESIGN.md "Metrics"): the FINAL map is rendered at the estimated pose of every processed
 frame (or every `every`-th), at the processing resolution (the system's camera). Per frame: PSNR over all
 pixels, SSIM, MS-SSIM, depth L1 over valid ground-truth depth (the rendered depth as blended, not divided by
-the silhouette, as SplaTAM evaluates it), and mIoU over the classes present in the frame's ground truth or
+the silhouette, as SplaTAM evaluates it; with exposure compensation the render's colour is put in the
+frame's estimated exposure first), and mIoU over the classes present in the frame's ground truth or
 prediction (void and label ids the tree does not know are ignored); each metric is the mean over frames.
 ATE uses every processed frame: camera centres after Umeyama alignment, SE(3) for RGB-D and Sim(3) for
 monocular runs (`ate_scale` is the Sim(3) scale, GT metres per map unit); `ate_splatam_cm` is SplaTAM's
@@ -30,7 +31,7 @@ from __future__ import annotations
 
 import logging
 import statistics
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -38,6 +39,7 @@ import torch
 from torch import Tensor
 
 from slam.data import Frame
+from slam.exposure import to_frame_exposure
 from slam.metrics.alignment import AlignmentError
 from slam.metrics.ate import ate, ate_splatam
 from slam.metrics.image import SSIM_WINDOW, depth_l1_cm, ms_ssim, psnr, ssim
@@ -208,6 +210,9 @@ def evaluate(
                     f"frame {position} was dataset frame {expected}: not the sequence the system processed"
                 )
             rendered = render_at(system, system.history.world_to_camera[position], camera, codec, backend)
+            if system.config.exposure.enabled:  # the map's colours as this frame's exposure shows them
+                exposure = system.history.exposures[position].to(rendered.color.device)
+                rendered = replace(rendered, color=to_frame_exposure(rendered.color, exposure).clamp(0, 1))
             _score_images(means, rendered, frame, depth_scale)
             if semantic and frame.semantics is not None:
                 _score_semantics(

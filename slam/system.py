@@ -136,6 +136,7 @@ class _History:
     frame_indices: list[int] = field(default_factory=list)
     timestamps: list[float] = field(default_factory=list)
     world_to_camera: list[Tensor] = field(default_factory=list)
+    exposures: list[Tensor] = field(default_factory=list)  # [2] (log gain, bias) as tracked; 0 with it off
 
 
 class SlamSystem:
@@ -277,6 +278,7 @@ class SlamSystem:
                 self._set_monocular_depth(view, initial, final=False)
             tracking = self._track(view, initial, snapshot)
             w2c = tracking.world_to_camera
+            view.exposure = tracking.exposure
         view.world_to_camera = w2c
         if self.mono and not first:
             self._set_monocular_depth(view, w2c, final=True)
@@ -289,6 +291,7 @@ class SlamSystem:
         self.history.frame_indices.append(int(frame.index))
         self.history.timestamps.append(float(frame.timestamp))
         self.history.world_to_camera.append(w2c.cpu())
+        self.history.exposures.append(self._exposure_of(view).clone())
         return PendingFrame(position, view, tracking, time.perf_counter() - started, previous_reference)
 
     def finish_frame(self, pending: PendingFrame) -> FrameResult:
@@ -300,7 +303,10 @@ class SlamSystem:
         except Exception:
             if self.frames_processed == pending.position + 1:
                 history = self.history
-                for entries in (history.frame_indices, history.timestamps, history.world_to_camera):
+                entries_of = (
+                    history.frame_indices, history.timestamps, history.world_to_camera, history.exposures
+                )
+                for entries in entries_of:
                     del entries[pending.position]
                 self.odometry_reference = pending.previous_reference
             raise
@@ -338,6 +344,12 @@ class SlamSystem:
             seconds=seconds, keyframe=is_keyframe, sections=clocks.sections(tracking, mapping, seconds),
         )  # fmt: skip
 
+    @staticmethod
+    def _exposure_of(view: Keyframe) -> Tensor:  # [2] float64 on the CPU
+        if view.exposure is None:
+            return torch.zeros(2, dtype=torch.float64)
+        return view.exposure.detach().double().cpu()
+
     def _tracking_poses(self) -> tuple[Tensor, Tensor | None]:  # world-to-camera [4, 4] each
         """The last two poses as tracking reads them: the history, except a pose a loop correction changed
         since (`tracked_poses`); None when only one frame was processed."""
@@ -366,8 +378,14 @@ class SlamSystem:
         if config.zero_velocity_fallback:
             candidates = [initial, self._tracking_poses()[0]]
             start = best_start(frozen, target, self.camera, candidates, config, self.backend)
+        exposure = None
+        if self.config.exposure.enabled and view.depth_supervised:  # started from the previous frame's
+            exposure = self.history.exposures[-1]
         try:
-            result = track(frozen, target, self.camera, start, config, self.backend, self.odometry_reference)
+            result = track(
+                frozen, target, self.camera, start, config, self.backend, self.odometry_reference,
+                exposure=exposure, exposure_prior=self.config.exposure.prior_weight,
+            )  # fmt: skip
         except FloatingPointError as exc:
             raise SlamError(f"tracking diverged at frame {view.frame_index}: {exc}") from None
         # The start-pose choice counts as tracking: its renders and the rest.
@@ -405,6 +423,7 @@ class SlamSystem:
             semantic_loss=self.semantic_loss, semantic_weight=config.semantics.weight,
             decoder_optimizer=self.decoder_optimizer, frame_index=view.frame_index, backend=self.backend,
             prior=config.mono if self.mono else None, adjust_poses=adjusted,
+            exposure=config.exposure if config.exposure.enabled else None,
         )  # fmt: skip
         for position in adjusted:  # the trajectory follows the adjusted keyframes
             adjusted_view = views[position]
@@ -614,6 +633,8 @@ class SlamSystem:
             list(history["frame_indices"]),
             list(history["timestamps"]),
             [p.double().clone() for p in history["world_to_camera"]],
+            [e.double().clone() for e in history.get("exposures", ())]
+            or [torch.zeros(2, dtype=torch.float64) for _ in history["frame_indices"]],
         )
         self.keyframes = [_keyframe_from_state(kf, self.device) for kf in state["keyframes"]]
         self.scene_radius = float(state["scene_radius"])
@@ -653,6 +674,8 @@ class _ProcessedViews(SequenceOf[Keyframe]):
             )
         view = self.system._prepare(frame)
         view.world_to_camera = self.system.history.world_to_camera[position]
+        if position > 0 and self.system.config.exposure.enabled:
+            view.exposure = self.system.history.exposures[position]
         return view
 
 
@@ -665,6 +688,7 @@ def _keyframe_state(kf: Keyframe) -> dict:
             k: v.detach().cpu().clone() for k, v in kf.scale_shift.state_dict().items()
         },
         "depth_supervised": kf.depth_supervised,
+        "exposure": kf.exposure,
     }  # fmt: skip
 
 
@@ -678,6 +702,7 @@ def _keyframe_from_state(state: dict, device: torch.device) -> Keyframe:
         world_to_camera=state["world_to_camera"].double(),
         prior=None if state.get("prior") is None else state["prior"].to(device),
         depth_supervised=bool(state.get("depth_supervised", True)),
+        exposure=state.get("exposure"),
     )
     if state.get("scale_shift") is not None:
         keyframe.scale_shift = ScaleShift(1.0, 0.0).to(device)

@@ -100,12 +100,15 @@ def test_short_run_tracks_and_maps(frames: list[Frame]) -> None:
     assert set(results[-1].mapping.losses) >= {"depth", "color", "semantic", "total"}
 
 
-@pytest.mark.parametrize("odometry_weight", [0.0, 1.0])
-def test_checkpoint_continues_identically(frames: list[Frame], odometry_weight: float) -> None:
+@pytest.mark.parametrize(("odometry_weight", "exposure"), [(0.0, False), (1.0, False), (0.0, True)])
+def test_checkpoint_continues_identically(
+    frames: list[Frame], odometry_weight: float, exposure: bool
+) -> None:
     # 18 iterations: past the decoder's warm-up, so the inter-level term (random pixel subset) runs too.
     changes = {
         "mapping": {"iterations": 18}, "semantics": {"loss": {"inter_max_pixels": 500}},
         "tracking": {"odometry_weight": odometry_weight},  # the checkpoint holds the previous frame
+        "exposure": {"enabled": exposure},  # and the frames' exposures
     }  # fmt: skip
     system = make_system("binary", changes)
     for frame in frames[:4]:
@@ -125,6 +128,9 @@ def test_checkpoint_continues_identically(frames: list[Frame], odometry_weight: 
     assert np.array_equal(system.trajectory().poses, restored.trajectory().poses)
     for name, value in system.map.params.items():
         assert torch.equal(value, restored.map.params[name]), name
+    exposures = torch.stack(system.history.exposures)
+    assert torch.equal(exposures, torch.stack(restored.history.exposures))
+    assert bool(exposures[1:].abs().sum() > 0) == exposure  # estimated only when on
 
 
 def test_a_run_does_not_depend_on_the_global_random_state(frames: list[Frame]) -> None:
