@@ -1,8 +1,9 @@
 """`DepthPriorConfig`: where monocular depth priors come from and how they are sampled.
 
 It follows slam.config's conventions (frozen dataclass, a docstring per field, validation naming the field,
-`from_dict`/`to_dict` through slam.config's own converters) so that it nests as `SlamConfig.mono.prior`.
-Only plain scalar fields are used (no tuples), which slam.config's converter handles and YAML keeps as is.
+`from_dict`/`to_dict` through slam.configio's converters, which slam.config uses too) so that it nests as
+`SlamConfig.mono.prior` without importing slam.config. Only plain scalar fields are used (no tuples), which
+the converter handles and YAML keeps as is.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from slam.configio import from_dict, to_dict
 from slam.priors.errors import DepthPriorConfigError
 
 ADAPTER_NAMES = ("dust3r",)
@@ -111,15 +113,10 @@ class DepthPriorConfig:
         _require(self, "file_pattern", groups >= 1, "a regular expression whose group 1 is the frame index")
 
     def to_dict(self) -> dict[str, Any]:
-        # Imported here because slam.config imports this module to nest the config.
-        from slam.config import to_dict
-
         return to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DepthPriorConfig:
-        from slam.config import from_dict
-
         return from_dict(cls, data)
 
 
