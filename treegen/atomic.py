@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
@@ -19,8 +20,13 @@ class OutputError(TreegenError, OSError):
     """
 
 
+# What a write says when the disk, a quota or `ulimit -f` has no room for it.
+_NO_ROOM = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
 def _cannot_write(target: Path, exc: OSError) -> OutputError:
-    return OutputError(f"{target}: cannot write: {exc.strerror or exc}")
+    hint = " (no room: free disk space or raise the limit, then run again)" if exc.errno in _NO_ROOM else ""
+    return OutputError(f"{target}: cannot write: {exc.strerror or exc}{hint}")
 
 
 @contextlib.contextmanager
@@ -43,7 +49,14 @@ def atomic_open(
     os.fchmod(fd, 0o666 & ~umask)
     try:
         with os.fdopen(fd, mode, encoding=None if binary else encoding, newline=None if binary else "") as f:
-            yield f
+            try:
+                yield f
+            except OSError as exc:  # a write of the caller's found the disk full
+                if exc.errno not in _NO_ROOM:
+                    raise
+                with contextlib.suppress(OSError):  # closing flushes the rest, which fails the same way
+                    f.close()
+                raise _cannot_write(target, exc) from None
             try:
                 f.flush()
                 os.fsync(f.fileno())
