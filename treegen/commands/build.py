@@ -12,6 +12,7 @@ from treegen.errors import TreegenError
 from treegen.llm.base import LLMBackend
 from treegen.llm.cache import ResponseCache
 from treegen.model import Tree
+from treegen.outputs import add_overwrite_option, check_output
 from treegen.pipeline import (
     DEFAULT_LEVELS,
     DEFAULT_MODEL,
@@ -39,7 +40,8 @@ Backends (--llm):
            from HIERSLAM_LLM_API_KEY, else OPENAI_API_KEY (local servers may need none).
 With --cache DIR (or --record), offline and openai answers are looked up in and recorded to the cache.
 
-The tree goes to -o OUT (written atomically, only once it is complete and valid) or to stdout;
+The tree goes to -o OUT (written atomically, only once it is complete and valid; an existing OUT only with
+--overwrite) or to stdout;
 progress and the summary go to stderr."""
 
 
@@ -101,6 +103,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--meshes", type=Path, metavar="DIR", help="one mesh per class name for the shape level"
     )
     parser.add_argument("--name", help="tree name (default: the class list's file name without extension)")
+    add_overwrite_option(parser)
     parser.set_defaults(func=run)
 
 
@@ -108,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
     levels = parse_levels(args.levels)
     if not 0 <= args.seed < 2**32:
         raise TreegenError(f"--seed {args.seed}: use an integer from 0 to 2**32 - 1")
+    if not writes_stdout(args):
+        check_output(args.output, args.overwrite)
     classes = load_class_list(args.classes)
     backend = make_backend(args)
     options = BuildOptions(
@@ -126,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write(text)
         sys.stdout.flush()
     else:
+        check_output(args.output, args.overwrite)
         atomic_write_text(args.output, text)
     print(summary(tree, report, backend, args), file=sys.stderr)
     return 0

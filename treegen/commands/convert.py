@@ -7,6 +7,7 @@ import argparse
 from treegen.classlist import load_class_list
 from treegen.errors import TreegenError
 from treegen.formats import FORMATS, output_format, read_tree_as, write_tree_as
+from treegen.outputs import add_overwrite_option, check_output
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -20,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "(.tsv: scannet-tsv; .json: the other JSON format than the input). Imports are checked: a class "
             "with two parents, a node named two ways, uneven depth and the tree rules are errors. "
             "replica-json has no place for level names or the tree name: give --levels and --name to keep "
-            "them. Output is written atomically."
+            "them. Output is written atomically; an existing OUT is replaced only with --overwrite."
         ),
     )
     parser.add_argument("input", metavar="IN", help="tree to read")
@@ -44,6 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--template", metavar="TSV",
         help="scannet-tsv output: copy every row of this ScanNet label table and append the level columns",
     )  # fmt: skip
+    add_overwrite_option(parser)
     parser.set_defaults(func=run)
 
 
@@ -62,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         args.input, args.from_format, classes=classes, levels=_level_names(args.levels), name=args.name
     )
     out_format = args.to_format or output_format(args.output, in_format)
+    check_output(args.output, args.overwrite)
     write_tree_as(tree, args.output, out_format, template=args.template)
     print(f"wrote {args.output} ({out_format}): {len(tree.classes)} classes, {tree.num_levels} levels")
     return 0

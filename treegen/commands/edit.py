@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from treegen.editing import Edit, apply_edits
 from treegen.model import load_tree, save_tree
+from treegen.outputs import add_overwrite_option, check_output
 
 
 class _AppendEdit(argparse.Action):
@@ -34,7 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "(`LargeItems/Furniture`, optionally starting with `root/`), and a class may be named by path, "
             "by name or by id (`bed`, `7`). A moved node keeps its level, so its destination must be one "
             "level above it; a group left empty by a move or merge is removed. The result is validated and "
-            "written atomically; on any error nothing is written. The provenance notes record the edits."
+            "written atomically (in place, or to -o OUT: an existing OUT only with --overwrite); on any "
+            "error nothing is written. The provenance notes record the edits."
         ),
     )
     parser.add_argument("tree", metavar="TREE", help="treegen tree file")
@@ -54,7 +57,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         dest="edits", help="move the children of group B into group A (same-named sub-groups merge), drop B",
     )  # fmt: skip
     parser.add_argument("--dry-run", action="store_true", help="check and report the edits, write nothing")
+    add_overwrite_option(parser)
     parser.set_defaults(func=run)
+
+
+def in_place(tree: str, output: str) -> bool:
+    """Whether `output` is the edited file itself (editing in place needs no --overwrite)."""
+    return output == tree or (Path(output).exists() and Path(output).samefile(tree))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     if args.dry_run:
         print(f"dry run: {output} not written")
     else:
+        check_output(output, args.overwrite or in_place(args.tree, output))
         save_tree(edited, output)
         print(f"wrote {output}")
     return 0
