@@ -13,6 +13,7 @@ documented where it is declared; the defaults and why they were chosen are in th
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -28,6 +29,8 @@ TRACKING_METHODS = ("lm", "adam")
 JACOBIANS = ("analytic", "fd")
 BACKEND_NAMES = ("auto", "torch", "cpu", "gsplat")
 MODES = ("rgbd", "mono")
+DEVICE_FORM = re.compile(r"cpu|cuda(:\d+)?")
+MAX_SEED = 2**32 - 1
 
 
 @dataclass(frozen=True)
@@ -483,6 +486,10 @@ class SlamConfig:
     def __post_init__(self) -> None:
         _check_choice(self, "backend", BACKEND_NAMES)
         _check_choice(self, "mode", MODES)
+        if not DEVICE_FORM.fullmatch(self.device):
+            raise ConfigError(f"device must be cpu, cuda or cuda:N, got {self.device!r}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed must be in 0..{MAX_SEED} (2^32 - 1), got {self.seed}")
         if self.max_gaussians is not None and self.max_gaussians < 1:
             raise ConfigError(f"max_gaussians must be >= 1 or null, got {self.max_gaussians}")
         if self.exposure.enabled and self.tracking.method != "lm":
@@ -543,6 +550,8 @@ def read_yaml(path: str | os.PathLike[str]) -> Any:
         raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {path} is not UTF-8 text (byte {exc.start}: {exc.reason})") from None
 
 
 def load_config(path: str | os.PathLike[str], base: SlamConfig | None = None) -> SlamConfig:

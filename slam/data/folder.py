@@ -36,6 +36,7 @@ from slam.data.frames import (
     FrameRecord,
     Sequence,
     make_camera,
+    numbered_rows,
     positive_number,
     preview,
     read_numbers,
@@ -148,13 +149,14 @@ def read_meta(root: Path) -> dict[str, float]:
 
 def read_poses(path: Path, count: int) -> tuple[list[np.ndarray], list[float] | None]:
     """poses.txt: (one 4x4 camera-to-world per frame, the TUM timestamps or None)."""
-    rows = read_numbers(path)
-    widths = {len(row) for row in rows}
-    if len(widths) > 1 or not widths <= {8, 12, 16}:
-        raise DatasetError(
-            f"{path}: each line needs 8 (TUM), 12 (3x4) or 16 (4x4) numbers, "
-            f"found lines of {sorted(widths)} numbers"
-        )
+    numbered = numbered_rows(path)
+    rows = [row for _, row in numbered]
+    for line_no, row in numbered:
+        if len(row) not in (8, 12, 16) or len(row) != len(rows[0]):
+            raise DatasetError(
+                f"{path}, line {line_no}: {len(row)} numbers; each line needs 8 (TUM), 12 (3x4) or 16 (4x4) "
+                f"numbers, all lines alike (line {numbered[0][0]} has {len(rows[0])})"
+            )
     if len(rows) != count:
         raise DatasetError(
             f"{path}: {len(rows)} poses for {count} frames (one line per frame, in frame order)"

@@ -299,6 +299,11 @@ def rigid_transform_problem(pose: np.ndarray) -> str | None:
 
 def read_numbers(path: Path) -> list[list[float]]:
     """Rows of numbers of a text file: whitespace or comma separated, `#` comments and blank lines skipped."""
+    return [row for _, row in numbered_rows(path)]
+
+
+def numbered_rows(path: Path) -> list[tuple[int, list[float]]]:
+    """`read_numbers` with the line number (from 1) of each row."""
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -309,7 +314,7 @@ def read_numbers(path: Path) -> list[list[float]]:
         if not line:
             continue
         try:
-            rows.append([float(v) for v in line.split()])
+            rows.append((line_no, [float(v) for v in line.split()]))
         except ValueError as exc:
             raise DatasetError(f"{path}, line {line_no}: not a row of numbers: {line!r}") from exc
     return rows
