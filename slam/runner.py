@@ -16,10 +16,13 @@ what SlamConfig has no place for (RUN_KEYS). `config.yaml` of a run is such a fi
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import math
 import os
+import pickle
+import shutil
 import signal
 import statistics
 import threading
@@ -37,17 +40,28 @@ from slam.data import Sequence, open_sequence, parse_frames, parse_resolution
 from slam.evaluation import evaluate
 from slam.export.ply import write_ply
 from slam.metrics.trajectory import write_tum
+from slam.paths import (
+    MARKER,
+    claim_folder,
+    content_sha256,
+    data_fingerprint,
+    has_entries,
+    read_marker,
+    settings_sha256,
+    write_marker,
+)
 from slam.pipeline import FramePipeline
 from slam.priors import open_depth_prior
-from slam.resources import configs_dir, preset_names
+from slam.resources import check_backend, check_device, check_resolution, configs_dir, preset_names
 from slam.semantics import SemanticCodec, build_codec
 from slam.synth import SynthConfig, write_scene
+from slam.synth.writer import SYNTH_COMMAND
 from slam.system import FrameResult, SlamSystem, progress_text
 from slam.timing import Stopwatch, add_sections
 from slam.visualize import default_render_frames, write_renders, write_trajectory_plot
-from treegen.atomic import atomic_open, atomic_write_text
+from treegen.atomic import atomic_write_bytes, atomic_write_text
 from treegen.errors import TreegenError
-from treegen.model import load_tree
+from treegen.model import Tree, load_tree
 from treegen.resources import trees_dir
 
 log = logging.getLogger("slam.runner")
@@ -58,6 +72,8 @@ CONFIG = "config.yaml"
 TRAJECTORY = "trajectory.txt"
 LOOPS = "loops.json"
 SCENE_DIR = "scene"  # where the synthetic scene goes when no --data is given
+EXTENSION_DIR = ".extension"  # an extension of a finished run is written here, then moved into OUT
+RUN_COMMAND = "slam run"
 SYNTHETIC_PRESET = "synthetic"
 # Preset used when --config is absent, by detected dataset format ("folder": the SlamConfig defaults).
 PRESET_BY_FORMAT = {"replica": "replica", "tum": "tum", "scannet": "scannet", "7scenes": "7scenes"}
@@ -67,6 +83,8 @@ RUN_KEYS = (
 )  # fmt: skip
 # Settings that may change between a run and its resume: they do not change the computed result.
 MACHINE_KEYS = ("backend", "device")
+# run: keys that make a run the same run (frames may grow; checkpoint_every, eval_every may change).
+SAME_RUN_KEYS = ("format", "resolution", "synthetic_frames", "concurrent")
 INTERRUPTED_EXIT = 130
 CHECKPOINT_KEYS = ("config", "data", "tree", "codec", "frames_done", "timing")
 REFINED = "refined"  # checkpoint entry: SlamSystem.refined_state() after the final refinement
@@ -234,49 +252,169 @@ def save_run_config(path: Path, config: SlamConfig, settings: RunSettings) -> No
 
 # ----- the run ---------------------------------------------------------------------------------------------
 def execute_run(
-    config: SlamConfig, settings: RunSettings, out: Path, *, resume: bool = False, progress: bool = True
+    config: SlamConfig,
+    settings: RunSettings,
+    out: Path,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
 ) -> int:
     """Run (or continue) SLAM into `out`; returns the exit code (0 done, 130 interrupted by Ctrl-C).
 
-    Raises RunError (or another TreegenError from the data, tree or SLAM system) for user errors; on a
-    failed frame the last good checkpoint stays in place.
+    `out` must be new, empty or a folder of `slam run` (its MARKER); `overwrite` allows any folder. An
+    extension of a finished run (--resume with more frames) is written into OUT/.extension and moved into
+    `out` only when it is complete. Raises RunError (or another TreegenError from the data, tree or SLAM
+    system) for user errors; on a failed frame the last good checkpoint stays in place.
     """
     settings = settings.resolved()
-    out.mkdir(parents=True, exist_ok=True)
-    checkpoint_path = out / CHECKPOINT
-    state = _read_checkpoint(checkpoint_path) if resume and checkpoint_path.exists() else None
-    if resume and state is None:
-        log.warning("%s: no checkpoint to resume from; starting a fresh run", out)
-    if not resume and (checkpoint_path.exists() or (out / METRICS).exists()):
-        raise RunError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    _preflight(config, settings.resolution)
+    marker = _claim_output(out, resume, overwrite)
     if settings.data is None:
         settings = replace(settings, data=_synthetic_scene(out / SCENE_DIR, config, settings, progress))
     sequence = open_sequence(settings.data, settings.format, settings.resolution, settings.frames)
     settings = replace(settings, data=Path(settings.data).resolve(), format=sequence.format)
-    codec = _build_codec(config.semantics.codec, settings.tree)
+    check_resolution(sequence.camera.width, sequence.camera.height, config.max_gaussians, config.device)
+    tree = None if config.semantics.codec == "none" else load_tree(settings.tree)
+    codec = build_codec(tree, config.semantics.codec)
+    identity = run_marker(config, settings, tree)
     prior = None
     if config.mode == "mono":
         prior = open_depth_prior(config.mono.prior, sequence, seed=config.seed, device=config.device)
         log.info("monocular run, depth prior: %s", prior.describe())
     system = SlamSystem(config, sequence.camera, codec, depth_prior=prior)
     timing = RunTiming()
-    if state is not None:
+    state = _resume_state(out) if resume else None
+    if state is None:
+        write_marker(out, identity)
+    else:
         _check_resumable(state, config, settings, sequence)
+        _check_same_run(marker or {}, identity)
         system.load_state_dict(system_state(state, system))
         timing = RunTiming(**state["timing"])
         if (out / METRICS).exists() and system.frames_processed == len(sequence):
             print(f"{out}: the run is already finished ({len(sequence)} frames); nothing to do")
             return 0
-    # A run being extended or redone is not finished until its new metrics exist.
-    (out / METRICS).unlink(missing_ok=True)
-    save_run_config(out / CONFIG, config, settings)
-    if not _process_frames(system, sequence, settings, timing, out, progress):
+    # A finished run stays as it is until its extension is complete.
+    work = out / EXTENSION_DIR if (out / METRICS).exists() else out
+    try:
+        code = _run_into(work, system, sequence, codec, settings, timing, progress)
+    except TreegenError as exc:
+        if work == out:
+            raise
+        raise RunError(f"{exc}\nthe finished run in {out} is unchanged") from None
+    if code == 0 and work != out:
+        _promote(work, out)
+    return code
+
+
+def _run_into(
+    work: Path,
+    system: SlamSystem,
+    sequence: Sequence,
+    codec: SemanticCodec,
+    settings: RunSettings,
+    timing: RunTiming,
+    progress: bool,
+) -> int:
+    """The frames, the refinement and the outputs, all written into `work`."""
+    save_run_config(work / CONFIG, system.config, settings)
+    if not _process_frames(system, sequence, settings, timing, work, progress):
         return INTERRUPTED_EXIT
-    if not _refine(system, sequence, timing, out, progress):
+    if not _refine(system, sequence, timing, work, progress):
         return INTERRUPTED_EXIT
-    metrics = _write_outputs(system, sequence, codec, settings, timing, out)
+    metrics = _write_outputs(system, sequence, codec, settings, timing, work)
     print(format_summary(metrics))
     return 0
+
+
+def _preflight(config: SlamConfig, resolution: tuple[int, int] | None) -> None:
+    """What can be checked before any data is read: the device, the renderer and the asked resolution."""
+    check_device(config.device)
+    check_backend(config.backend, config.device)
+    if resolution is not None:
+        check_resolution(*resolution, config.max_gaussians, config.device)
+
+
+def _claim_output(out: Path, resume: bool, overwrite: bool) -> dict[str, Any] | None:
+    """Make `out` this run's folder; the marker of the run there when it continues one, else None."""
+    marker = claim_folder(out, RUN_COMMAND, overwrite=overwrite)
+    if resume:
+        return marker
+    if marker is not None and ((out / CHECKPOINT).exists() or (out / METRICS).exists()) and not overwrite:
+        raise RunError(
+            f"{out} already holds a run; pass --resume to continue it, --overwrite to replace it, or choose "
+            "another --out"
+        )
+    if overwrite:  # the outputs that mark a run started or finished go first
+        for name in (METRICS, CHECKPOINT):
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / EXTENSION_DIR, ignore_errors=True)
+    return None
+
+
+def _resume_state(out: Path) -> dict | None:
+    """The checkpoint to continue: an interrupted extension's, else the run's; None (with a warning) when
+    there is none."""
+    for folder in (out / EXTENSION_DIR, out):
+        if (folder / CHECKPOINT).exists():
+            return read_checkpoint(folder / CHECKPOINT)
+    log.warning("%s: no checkpoint to resume from; starting a fresh run", out)
+    return None
+
+
+def run_marker(config: SlamConfig, settings: RunSettings, tree: Tree | None) -> dict[str, Any]:
+    """The MARKER of a run: what a resume must agree on (settings, tree and class list content, data)."""
+    section = settings.to_section()
+    same = {
+        "config": {key: value for key, value in config.to_dict().items() if key not in MACHINE_KEYS},
+        "run": {key: section[key] for key in SAME_RUN_KEYS},
+    }
+    return {
+        "command": RUN_COMMAND,
+        "settings_sha256": settings_sha256(same),
+        "tree": None
+        if tree is None
+        else {"path": str(settings.tree), "sha256": content_sha256(settings.tree)},
+        "class_list_sha256": None if tree is None else tree.provenance.class_list_sha256,
+        "data": {"path": str(settings.data), "fingerprint": data_fingerprint(settings.data)},
+    }
+
+
+def _check_same_run(marker: dict[str, Any], identity: dict[str, Any]) -> None:
+    """The tree, class list and data have the content the run started with (after _check_resumable)."""
+    problems = []
+    old_tree, new_tree = marker.get("tree"), identity["tree"]
+    if old_tree != new_tree and new_tree is not None:
+        problems.append(
+            f"the tree file {new_tree['path']} changed since the run started (sha256 "
+            f"{(old_tree or {}).get('sha256', 'none')[:12]} then, {new_tree['sha256'][:12]} now): the map's "
+            "semantic codes would be read with another codec"
+        )
+    elif marker.get("class_list_sha256") != identity["class_list_sha256"]:
+        problems.append("the tree's class list changed since the run started")
+    if marker.get("data") != identity["data"]:
+        problems.append(
+            f"the data in {identity['data']['path']} changed since the run started (file names or sizes)"
+        )
+    if marker.get("settings_sha256") != identity["settings_sha256"]:
+        problems.append("the settings differ from the run's")
+    if problems:
+        raise RunError(
+            "cannot resume: " + "; ".join(problems) + "; restore them, or start a new run in another --out"
+        )
+
+
+def _promote(stage: Path, out: Path) -> None:
+    """Move a complete extension's outputs from `stage` into `out`. The old metrics.json goes first and the
+    new one comes last, so that a crash in between leaves an unfinished run that --resume completes."""
+    (out / METRICS).unlink(missing_ok=True)
+    for path in sorted(p for p in stage.rglob("*") if p.is_file() and p.name != METRICS):
+        target = out / path.relative_to(stage)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, target)
+    os.replace(stage / METRICS, out / METRICS)
+    shutil.rmtree(stage)
 
 
 def _synthetic_scene(folder: Path, config: SlamConfig, settings: RunSettings, progress: bool) -> Path:
@@ -286,8 +424,24 @@ def _synthetic_scene(folder: Path, config: SlamConfig, settings: RunSettings, pr
         seed=config.seed, frames=settings.synthetic_frames, resolution=settings.resolution or (160, 120)
     )
     if _scene_description(folder / "scene.json") != (scene.seed, scene.frames, list(scene.resolution)):
+        _check_own_scene(folder)
         write_scene(folder, scene, overwrite=True, progress=progress)
     return folder.resolve()
+
+
+def _check_own_scene(folder: Path) -> None:
+    """`folder` is new, empty or a scene `slam synth` wrote: never replace other files."""
+    marker = read_marker(folder) if folder.is_dir() else None
+    if (
+        folder.exists()
+        and (not folder.is_dir() or has_entries(folder))
+        and (marker or {}).get("command") != SYNTH_COMMAND
+    ):
+        raise RunError(
+            f"{folder}: holds files that `slam synth` did not write (no {MARKER} of it); without --data "
+            f"`slam run` generates the synthetic room there and never replaces other files: pass --data "
+            f"{folder} to run on them, or choose another --out"
+        )
 
 
 def _scene_description(path: Path) -> tuple[Any, Any, Any] | None:
@@ -298,10 +452,6 @@ def _scene_description(path: Path) -> tuple[Any, Any, Any] | None:
     if not isinstance(described, dict):
         return None
     return described.get("seed"), described.get("frames"), described.get("resolution")
-
-
-def _build_codec(kind: str, tree_path: Path) -> SemanticCodec:
-    return build_codec(None if kind == "none" else load_tree(tree_path), kind)
 
 
 def _identity(settings: RunSettings, codec_kind: str) -> dict[str, Any]:
@@ -434,7 +584,7 @@ def _refine(system: SlamSystem, sequence: Sequence, timing: RunTiming, out: Path
     if system.config.mapping.final_iterations == 0:
         return True
     path = out / CHECKPOINT
-    state = _read_checkpoint(path)
+    state = read_checkpoint(path)
     if restore_refined(state, system):
         return True
     try:
@@ -449,8 +599,7 @@ def _refine(system: SlamSystem, sequence: Sequence, timing: RunTiming, out: Path
         raise RunError(f"{exc}\nduring the final refinement; {_last_checkpoint_note(out)}") from None
     timing.refine_seconds, timing.refine_iterations = stats.seconds, stats.iterations
     state.update({REFINED: system.refined_state(), "timing": asdict(timing)})
-    with atomic_open(path, "wb") as f:
-        torch.save(state, f)
+    _save_state(path, state)
     return True
 
 
@@ -467,7 +616,7 @@ def _last_checkpoint_note(out: Path) -> str:
     path = out / CHECKPOINT
     if not path.exists():
         return "no checkpoint was saved yet"
-    frames = _read_checkpoint(path)["frames_done"]
+    frames = read_checkpoint(path)["frames_done"]
     return f"the last good checkpoint ({frames} frames) is {path}; fix the cause and continue with --resume"
 
 
@@ -502,8 +651,7 @@ def save_checkpoint(out: Path, system: SlamSystem, settings: RunSettings, timing
     state = system.state_dict()
     state.update(_identity(settings, system.config.semantics.codec))
     state.update(frames_done=system.frames_processed, timing=asdict(timing), run=settings.to_section())
-    with atomic_open(out / CHECKPOINT, "wb") as f:
-        torch.save(state, f)
+    _save_state(out / CHECKPOINT, state)
     write_tum(out / TRAJECTORY, system.trajectory())
 
 
@@ -514,15 +662,41 @@ def system_state(checkpoint: dict, system: SlamSystem) -> dict:
     return {**checkpoint, "codec": codec}
 
 
-def _read_checkpoint(path: Path) -> dict:
+def _save_state(path: Path, state: dict) -> None:
+    """torch.save through memory, so that a full disk is reported as such (torch.save into a file that
+    fails says only "unexpected pos")."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getbuffer())
+
+
+def read_checkpoint(path: Path, error: type[TreegenError] = RunError) -> dict:
+    """A `slam run` checkpoint (tensors and plain data only); `error` with the reason when it is not one."""
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise error(f"cannot read checkpoint {path}: {exc.strerror or exc}") from None
+    if size == 0:
+        raise error(f"checkpoint {path} is empty (0 bytes): its save did not complete; start a new run")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for truncated or foreign files
-        raise RunError(f"cannot read checkpoint {path}: {exc}") from None
-    missing = [key for key in CHECKPOINT_KEYS if key not in state]
+    except pickle.UnpicklingError:
+        raise error(
+            f"checkpoint {path} holds objects other than tensors and plain data; it was not written by "
+            "`slam run` and is not loaded"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 - torch raises many types for truncated or foreign files
+        raise error(f"checkpoint {path} is damaged or not a PyTorch file ({_first_line(exc)})") from None
+    missing = [key for key in CHECKPOINT_KEYS if not isinstance(state, dict) or key not in state]
     if missing:
-        raise RunError(f"{path} is not a `slam run` checkpoint (missing {', '.join(missing)})")
+        raise error(f"{path} is not a `slam run` checkpoint (missing {', '.join(missing)})")
     return state
+
+
+def _first_line(exc: Exception) -> str:
+    """The first line of torch's message (the rest is advice on unsafe loading that does not apply)."""
+    lines = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
 
 
 def _write_outputs(
@@ -557,9 +731,7 @@ def _write_outputs(
     if system.config.loops.enabled:
         atomic_write_text(out / LOOPS, json.dumps(loops_document(system), indent=2, allow_nan=False) + "\n")
     metrics["time_s"] = add_sections(metrics["time_s"], {"evaluation": time.perf_counter() - started})
-    with atomic_open(out / METRICS, "w") as f:
-        json.dump(metrics, f, indent=2, allow_nan=False)
-        f.write("\n")
+    atomic_write_text(out / METRICS, json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     return metrics
 
 
@@ -629,9 +801,11 @@ def ensure_not_upsampled(resolution: tuple[int, int], native: tuple[int, int]) -
 __all__ = [
     "CHECKPOINT",
     "CONFIG",
+    "EXTENSION_DIR",
     "LOOPS",
     "METRICS",
     "PRESET_BY_FORMAT",
+    "RUN_COMMAND",
     "REFINED",
     "SYNTHETIC_PRESET",
     "TRAJECTORY",
@@ -647,6 +821,8 @@ __all__ = [
     "resolve_preset",
     "resolve_tree",
     "save_checkpoint",
+    "read_checkpoint",
+    "run_marker",
     "save_run_config",
     "system_state",
 ]

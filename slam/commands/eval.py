@@ -15,19 +15,18 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
 from slam.commands import CommandError
 from slam.config import MODES, ConfigError, SlamConfig, override
 from slam.data import Sequence, open_sequence
 from slam.evaluation import evaluate
 from slam.render import Camera
+from slam.resources import check_backend, check_device
 from slam.runner import (
     CHECKPOINT,
-    CHECKPOINT_KEYS,
     METRICS,
     RunTiming,
     format_summary,
+    read_checkpoint,
     restore_refined,
     system_state,
 )
@@ -108,11 +107,8 @@ def load_run(run_dir: Path, *, backend: str | None = None, device: str | None = 
         raise CommandError(f"{run_dir}: no such directory")
     if not path.is_file():
         raise CommandError(f"{path}: no checkpoint; is {run_dir} the output folder of `slam run`?")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for truncated or foreign files
-        raise CommandError(f"cannot read checkpoint {path}: {exc}") from None
-    missing = [key for key in (*CHECKPOINT_KEYS, "camera", "map", "history") if key not in state]
+    state = read_checkpoint(path, CommandError)
+    missing = [key for key in ("camera", "map", "history") if key not in state]
     if missing:
         raise CommandError(f"{path} is not a `slam run` checkpoint (missing {', '.join(missing)})")
     changes = {key: value for key, value in (("backend", backend), ("device", device)) if value is not None}
@@ -120,6 +116,8 @@ def load_run(run_dir: Path, *, backend: str | None = None, device: str | None = 
         config = override(SlamConfig.from_dict(state["config"]), changes)
     except ConfigError as exc:
         raise CommandError(f"{path}: {exc}") from None
+    check_device(config.device)
+    check_backend(config.backend, config.device)
     kind = config.semantics.codec
     if state["codec"] != kind:
         raise CommandError(f"{path}: codec {state['codec']!r} differs from its config's {kind!r}")

@@ -12,6 +12,7 @@ from slam.config import BACKEND_NAMES, MODES, SPEEDS, SlamConfig, override
 from slam.data import FORMAT_NAMES, detect_format, open_sequence, parse_resolution
 from slam.runner import (
     CONFIG,
+    EXTENSION_DIR,
     PRESET_BY_FORMAT,
     SYNTHETIC_PRESET,
     RunSettings,
@@ -94,6 +95,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
     )
     parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="write into an --out that holds other files or another run (files of the same names are "
+        "replaced; OUT/scene/ is never replaced unless `slam synth` made it)",
+    )
+    parser.add_argument(
         "--checkpoint-every",
         type=int,
         default=None,
@@ -139,16 +146,21 @@ def run(args: argparse.Namespace) -> int:
         native = open_sequence(settings.data, settings.format).native_camera
         capped = ensure_not_upsampled(settings.resolution, (native.width, native.height))
         settings = replace(settings, resolution=capped)
-    return execute_run(config, settings, args.out, resume=args.resume, progress=not args.quiet)
+    if args.resume and args.overwrite:
+        raise CommandError("--resume continues the run in --out, --overwrite replaces it: pass one of them")
+    return execute_run(
+        config, settings, args.out, resume=args.resume, overwrite=args.overwrite, progress=not args.quiet
+    )
 
 
 def _base_config(args: argparse.Namespace) -> tuple[SlamConfig, dict[str, Any]]:
-    """The --config file; on --resume the run's own config.yaml; else the preset of the data's format
-    (synthetic without --data)."""
+    """The --config file; on --resume the run's own config.yaml (an interrupted extension's first); else
+    the preset of the data's format (synthetic without --data)."""
     if args.config is not None:
         return load_run_config(resolve_preset(args.config))
-    if args.resume and (args.out / CONFIG).is_file():
-        return load_run_config(args.out / CONFIG)
+    for folder in (args.out / EXTENSION_DIR, args.out):
+        if args.resume and (folder / CONFIG).is_file():
+            return load_run_config(folder / CONFIG)
     if args.data is None:
         preset: str | None = SYNTHETIC_PRESET
     else:

@@ -7,7 +7,9 @@
     DIR/cam_params.json                        {"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}}
     DIR/scene.json                             our own description of the room (loaders never need it)
 
-Every file is written atomically; scene.json comes last, so its presence means a complete scene.
+Every file is written atomically; scene.json comes last, so its presence means a complete scene. The folder
+must be new or empty (or --overwrite); its MARKER (slam.paths) says `slam synth` made it, which lets
+`slam run` regenerate its own scene but never a folder of other files.
 The same configuration gives byte-identical files. The options `path`, `depth_noise` and `exposure`
 (see `SynthConfig`) default to the original orbit with exact depth and fixed exposure, whose images,
 depth, labels and poses are unchanged by their existence.
@@ -28,6 +30,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from slam import __version__
+from slam.paths import claim_folder, has_entries, settings_sha256, write_marker
 from slam.synth.room import (
     AMBIENT,
     DIRECTIONAL_LIGHTS,
@@ -46,6 +49,7 @@ from treegen.classlist import class_list_sha256, load_class_list
 from treegen.errors import TreegenError
 from treegen.resources import classes_dir
 
+SYNTH_COMMAND = "slam synth"
 DEPTH_SCALE = 6553.5
 JPEG_QUALITY = 95
 UINT16_MAX = 65535
@@ -107,7 +111,7 @@ def write_scene(
 ) -> SynthSummary:
     started = time.perf_counter()
     out = Path(out)
-    _prepare_output(out, overwrite)
+    _prepare_output(out, config, overwrite)
     room = build_room(config.seed, config.classes)
     camera = synth_camera(*config.resolution)
     poses = camera_poses(config.path, config.frames, config.seed)
@@ -177,17 +181,13 @@ def format_traj(poses: np.ndarray) -> str:  # [N, 4, 4]; %.18e keeps every float
 
 def describe(room: Room, config: SynthConfig) -> dict:
     """scene.json: everything needed to understand (not to load) the scene."""
-    class_list = config.classes if config.classes is not None else classes_dir() / "replica.txt"
     camera = synth_camera(*config.resolution)
     return {
         "generator": f"hierslam slam synth {__version__}",
         "seed": config.seed,
         "frames": config.frames,
         "resolution": list(config.resolution),
-        "class_list": {
-            "file": Path(class_list).name,
-            "sha256": class_list_sha256(load_class_list(class_list)),
-        },
+        "class_list": _class_list(config),
         "camera": {
             "fx": camera.fx,
             "fy": camera.fy,
@@ -252,21 +252,34 @@ def describe_sensor(config: SynthConfig) -> dict:
     }
 
 
+def _class_list(config: SynthConfig) -> dict[str, str]:
+    path = config.classes if config.classes is not None else classes_dir() / "replica.txt"
+    return {"file": Path(path).name, "sha256": class_list_sha256(load_class_list(path))}
+
+
 def _texture_json(texture: object) -> dict:
     data = asdict(texture)
     return {k: list(v) if isinstance(v, tuple) else v for k, v in data.items()}
 
 
-def _prepare_output(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise SynthError(f"{out}: exists and is not a folder")
-    if not out.exists() or not any(out.iterdir()):
-        return
-    if not overwrite:
-        raise SynthError(f"{out}: folder is not empty; choose another --out or pass --overwrite")
+def _prepare_output(out: Path, config: SynthConfig, overwrite: bool) -> None:
+    """Claim `out` for this scene: new or empty, else only with `overwrite`, which removes exactly the
+    files this generator writes (_OWN_FILES)."""
+    claim_folder(out, SYNTH_COMMAND, overwrite=overwrite)
+    if has_entries(out) and not overwrite:
+        raise SynthError(f"{out}: folder is not empty (a scene); choose another --out or pass --overwrite")
     for sub, pattern in _OWN_FILES:
         folder = out / sub
         if folder.is_dir():
             for path in folder.iterdir():
                 if path.is_file() and pattern.fullmatch(path.name):
                     path.unlink()
+    settings = {**asdict(config), "classes": None if config.classes is None else str(config.classes)}
+    write_marker(
+        out,
+        {
+            "command": SYNTH_COMMAND,
+            "settings_sha256": settings_sha256(settings),
+            "class_list_sha256": _class_list(config)["sha256"],
+        },
+    )
