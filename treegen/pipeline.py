@@ -45,6 +45,7 @@ from treegen.llm.base import LLMBackend, LLMRequest
 from treegen.llm.cache import Origin, answer_from
 from treegen.model import Group, Leaf, Provenance, Tree, validate_tree
 from treegen.prompts import PromptLibrary
+from treegen.redact import redact
 from treegen.shapes import ShapeEmbedder, cluster_shapes
 
 STAGES = ("size", "function", "geometry")
@@ -59,8 +60,8 @@ Progress = Callable[[str], None]
 
 
 def stderr_progress(message: str) -> None:
-    """Progress and warnings on stderr (through tqdm, so an active progress bar is not garbled)."""
-    tqdm.write(f"treegen build: {message}", file=sys.stderr)
+    """Progress and warnings on stderr (through tqdm, so an active progress bar is not garbled), redacted."""
+    tqdm.write(redact(f"treegen build: {message}"), file=sys.stderr)
 
 
 @dataclass(frozen=True)

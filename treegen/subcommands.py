@@ -11,6 +11,7 @@ import sys
 from collections.abc import Sequence
 
 from treegen.errors import TreegenError
+from treegen.redact import redact, redact_logs
 
 
 def build_command_parser(
@@ -32,13 +33,15 @@ def run_command_line(
 
     0 or the command's own code on success (also 0 when the reader of stdout went away, e.g. `... | head`),
     2 for a user-facing `TreegenError` (printed as `<prog> <command>: error: ...`), 130 for Ctrl-C.
+    Messages and log records are redacted (`treegen.redact`).
     """
+    redact_logs()
     args = parser.parse_args(argv)
     where = f"{parser.prog} {args.command}"
     try:
         return int(args.func(args) or 0)
     except TreegenError as exc:
-        print(f"{where}: error: {exc}", file=sys.stderr)
+        print(f"{where}: error: {redact(str(exc))}", file=sys.stderr)
         return 2
     except BrokenPipeError:
         # The reader went away; not an error of ours.

@@ -7,14 +7,18 @@ and after (a case that is meant to write lists the files it writes).
 
 from __future__ import annotations
 
+import logging
 import shutil
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
 
 from treegen.cli import main as treegen_main
+from treegen.redact import redact
 
 KITCHEN = Path(__file__).resolve().parents[1] / "fixtures" / "trees" / "kitchen.json"
 CLASSES = "1\tchair\n2\ttable\n3\tlamp\n4\tmug\n"
@@ -49,9 +53,9 @@ def check(case: Case, folder: Path, capsys: pytest.CaptureFixture[str]) -> str:
     assert "Traceback" not in err, err
     assert code == case.code, f"{case.name}: exit {code}, stderr: {err}"
     if code == 2:
-        first = err.splitlines()[0]
-        assert first.startswith("treegen ") and ": error: " in first, err
-        assert case.fragment in err, err
+        errors = [line for line in err.splitlines() if ": error: " in line]
+        assert len(errors) == 1 and errors[0].startswith("treegen "), err  # progress lines may come first
+        assert case.fragment in err[err.index(errors[0]) :], err
     else:
         assert case.fragment in out + err, out + err
     return err
@@ -151,3 +155,118 @@ def test_build_refuses_before_any_llm_request(tmp_path: Path, capsys: pytest.Cap
     assert treegen_main(argv) == 2
     assert not cache.exists()
     assert "already exists" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------- LLM servers
+
+SECRET = "sk-reliability-0123456789-SECRET"
+URL_PASSWORD = "url-pass-4321"
+URL_QUERY_KEY = "query-key-9876"
+
+
+class RawServer:
+    """An OpenAI-compatible endpoint that answers every request with fixed bytes; `{auth}` in the body is
+    replaced by the request's Authorization header (a server that echoes the key in its error)."""
+
+    def __init__(self, status: int, content_type: str, body: bytes) -> None:
+        reply = (status, content_type, body)
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self) -> None:  # noqa: N802 (http.server API)
+                self.rfile.read(int(self.headers["Content-Length"]))
+                status, content_type, body = reply
+                data = body.replace(b"{auth}", self.headers.get("Authorization", "").encode())
+                self.send_response(status)
+                self.send_header("Content-Type", content_type)
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            def log_message(self, *args: object) -> None:
+                pass
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True).start()
+        self.address = f"127.0.0.1:{self.httpd.server_address[1]}"
+
+
+@pytest.fixture
+def server(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[[int, str, bytes], RawServer]]:
+    for var in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy", "all_proxy"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("NO_PROXY", "127.0.0.1")
+    monkeypatch.setenv("HIERSLAM_LLM_API_KEY", SECRET)
+    servers: list[RawServer] = []
+
+    def start(status: int, content_type: str, body: bytes) -> RawServer:
+        servers.append(RawServer(status, content_type, body))
+        return servers[-1]
+
+    yield start
+    for started in servers:
+        started.httpd.shutdown()
+        started.httpd.server_close()
+
+
+def openai_argv(folder: Path, base_url: str) -> list[str]:
+    return [
+        *build_argv(folder, "-o", str(folder / "tree.json")),
+        "--llm", "openai", "--model", "m", "--base-url", base_url, "--max-retries", "0",
+    ]  # fmt: skip
+
+
+SERVER_CASES = [
+    (200, "text/html", b"<html><body>" + b"maintenance " * 500 + b"</body></html>",
+     "answered the 'size' request with HTTP 200 but not a chat completion (content type 'text/html'): "
+     "'<html><body>maintenance"),
+    (200, "application/json", b'{"error": {"message": "quota"}}', "not a chat completion"),
+    (200, "application/json", b"", "not a chat completion (content type 'application/json'): an empty body"),
+    (200, "application/json", b'{"choices": [{"message": {"content": 7}}]}', "not a chat completion"),
+    (200, "application/json", b"[" * 100_000, "not a chat completion"),
+    (400, "application/json", b'{"error": {"message": "invalid key {auth}"}}', "HTTP 400: 'Error code: 400"),
+    (502, "text/html", b"<html>bad gateway {auth}</html>", "failed the 'size' request 1 times"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("status", "content_type", "body", "fragment"), SERVER_CASES)
+def test_llm_server_answers(server, tmp_path, capsys, status, content_type, body, fragment):
+    address = server(status, content_type, body).address
+    case = Case("server", lambda d: openai_argv(d, f"http://{address}/v1"), 2, fragment)
+    err = check(case, tmp_path, capsys)
+    assert f"LLM server http://{address}/v1/" in err
+    assert max(len(line) for line in err.splitlines()) < 600  # the body is cut, not pasted whole
+    assert SECRET not in err
+
+
+def test_credentials_in_the_base_url_are_redacted(server, tmp_path, capsys):
+    address = server(400, "application/json", b'{"error": {"message": "no: {auth}"}}').address
+    url = f"http://alice:{URL_PASSWORD}@{address}/v1?key={URL_QUERY_KEY}"
+    case = Case("credentials", lambda d: openai_argv(d, url), 2, f"LLM server http://***@{address}/v1/?key=***")
+    err = check(case, tmp_path, capsys)
+    for secret in (SECRET, URL_PASSWORD, URL_QUERY_KEY, "alice"):
+        assert secret not in err
+    assert "Basic ***" in err  # the server echoed the Basic header the client made of alice:url-pass-4321
+
+
+def test_log_records_are_redacted(server, tmp_path, capsys):
+    address = server(500, "text/plain", b"down").address
+    treegen_main(openai_argv(tmp_path, f"http://{address}/v1?key={URL_QUERY_KEY}"))
+    capsys.readouterr()
+    record = logging.getLogger("httpx").makeRecord("httpx", logging.INFO, "f", 1, "GET %s with %s", (
+        f"http://{address}/v1?key={URL_QUERY_KEY}", SECRET), None)  # fmt: skip
+    assert URL_QUERY_KEY not in record.getMessage() and SECRET not in record.getMessage()
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("see https://bob:hunter2@example.com/v1", "see https://***@example.com/v1"),
+        ("GET http://h/v1/chat?api_key=abc123&x=1 failed", "GET http://h/v1/chat?api_key=***&x=*** failed"),
+        ("Authorization: Bearer abc.def-ghi", "Authorization: Bearer ***"),
+        ("key sk-abcdefghijklmnop echoed", "key sk-*** echoed"),
+        ("nothing secret here: tree.json:3", "nothing secret here: tree.json:3"),
+    ],
+)
+def test_redact(text: str, expected: str) -> None:
+    assert redact(text) == expected

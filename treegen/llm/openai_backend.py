@@ -2,7 +2,9 @@
 
 The API key comes from the environment only: `HIERSLAM_LLM_API_KEY`, else `OPENAI_API_KEY`. Local servers
 that need no key get a placeholder. The key is handed to the SDK client and nowhere else: it is not an
-attribute of the backend, not part of any request, cache entry, tree or message.
+attribute of the backend, not part of any request, cache entry, tree or message; it and the credentials of the
+base URL (user:password, query values) are registered with `treegen.redact`, so no message or log shows them
+even when a server echoes them.
 
 Retries are done here rather than by the SDK (its `max_retries` is 0) so the policy is explicit: timeouts,
 connection errors, HTTP 408/409/429 and 5xx are retried up to `max_retries` times with exponential backoff
@@ -11,14 +13,17 @@ connection errors, HTTP 408/409/429 and 5xx are retried up to `max_retries` time
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable
+from typing import Any
 
 import openai
 
 from treegen.errors import TreegenError
 from treegen.llm.base import LLMRequest
+from treegen.redact import redact, register_secret, register_url_secrets
 
 API_KEY_ENV_VARS = ("HIERSLAM_LLM_API_KEY", "OPENAI_API_KEY")
 # Sent when no key is set: OpenAI rejects it with HTTP 401 (reported with the variable names to set),
@@ -28,9 +33,11 @@ RETRYABLE_STATUS = frozenset({408, 409, 429})
 
 
 def api_key_from_env() -> str:
+    """The key from the environment (registered as a secret, so no message shows it), else the placeholder."""
     for var in API_KEY_ENV_VARS:
         value = os.environ.get(var, "").strip()
         if value:
+            register_secret(value)
             return value
     return NO_KEY_PLACEHOLDER
 
@@ -43,14 +50,40 @@ def is_retryable(exc: openai.APIError) -> bool:
     return False
 
 
+def excerpt(text: str, limit: int = 200) -> str:
+    """`text` on one line, redacted, cut to `limit` characters (saying how long it was)."""
+    flat = " ".join(redact(text).split())
+    if not flat:
+        return "an empty body"
+    return repr(flat) if len(flat) <= limit else f"{flat[:limit]!r}... ({len(text)} characters)"
+
+
+def chat_content(body: str) -> str | None:
+    """The answer text of a chat-completion JSON body ("" when it has none); None if it is not one."""
+    try:
+        data = json.loads(body)
+    except (ValueError, RecursionError):
+        return None
+    choices = data.get("choices") if isinstance(data, dict) else None
+    if not isinstance(choices, list):
+        return None
+    if not choices:
+        return ""
+    message = choices[0].get("message") if isinstance(choices[0], dict) else None
+    content = message.get("content") if isinstance(message, dict) else None
+    if content is None:
+        return "" if isinstance(message, dict) else None
+    return content if isinstance(content, str) else None
+
+
 def describe_error(exc: openai.APIError) -> str:
     if isinstance(exc, openai.APITimeoutError):
         return "the request timed out"
     if isinstance(exc, openai.APIConnectionError):
         return f"cannot connect ({exc.__cause__ or exc.message})"
     if isinstance(exc, openai.APIStatusError):
-        return f"HTTP {exc.status_code}: {exc.message}"
-    return str(exc)
+        return f"HTTP {exc.status_code}: {excerpt(exc.message, limit=300)}"
+    return redact(str(exc))
 
 
 class OpenAIBackend:
@@ -76,10 +109,12 @@ class OpenAIBackend:
         self.backoff_s = backoff_s
         self.max_backoff_s = max_backoff_s
         self._sleep = sleep
+        register_url_secrets(base_url)
         self._client = openai.OpenAI(
             api_key=api_key_from_env(), base_url=base_url, timeout=timeout_s, max_retries=0
         )
-        self.base_url = str(self._client.base_url)
+        register_url_secrets(str(self._client.base_url))  # also $OPENAI_BASE_URL
+        self.base_url = redact(str(self._client.base_url))  # for messages
 
     def backoff(self, retry: int) -> float:
         """Seconds to wait before retry number `retry` (0-based)."""
@@ -90,7 +125,7 @@ class OpenAIBackend:
         attempt = 0
         while True:
             try:
-                response = self._client.chat.completions.create(
+                raw = self._client.chat.completions.with_raw_response.create(
                     model=request.model,
                     messages=[{"role": "user", "content": request.prompt}],
                     temperature=request.temperature,
@@ -115,6 +150,17 @@ class OpenAIBackend:
                     ) from None
                 self._sleep(self.backoff(attempt - 1))
                 continue
-            if not response.choices:
-                return ""
-            return response.choices[0].message.content or ""
+            return self._content(raw.http_response, request)
+
+    def _content(self, response: Any, request: LLMRequest) -> str:
+        """The answer text of a 2xx response (the SDK's httpx response object); a body that is not a chat
+        completion is a TreegenError."""
+        content = chat_content(response.text)
+        if content is None:
+            raise TreegenError(
+                f"LLM server {self.base_url} answered the {request.stage!r} request with HTTP "
+                f"{response.status_code} but not a chat completion (content type "
+                f"{response.headers.get('content-type', 'none')!r}): {excerpt(response.text)}; "
+                "is --base-url the server's OpenAI-compatible endpoint (often ending in /v1)?"
+            )
+        return content
