@@ -5,9 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from slam.commands import CommandError
+from slam.config import MAX_SEED
 from slam.data import parse_resolution
+from slam.resources import available_memory
 from slam.synth import SynthConfig, write_scene
 from slam.synth.room import PATHS
+
+SYNTH_BYTES_PER_PIXEL = 64
+"""Lower bound of the renderer's memory per pixel: eight float64 images (rays, depth, colour, labels)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -75,10 +81,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not 0 <= args.seed <= MAX_SEED:
+        raise CommandError(f"--seed must be in 0..{MAX_SEED} (2^32 - 1), got {args.seed}")
+    resolution = parse_resolution(args.resolution)
+    _check_memory(*resolution)
     config = SynthConfig(
         seed=args.seed,
         frames=args.frames,
-        resolution=parse_resolution(args.resolution),
+        resolution=resolution,
         classes=args.classes,
         path=args.path,
         depth_noise=args.depth_noise,
@@ -91,3 +101,12 @@ def run(args: argparse.Namespace) -> int:
         f"{len(summary.classes)} classes) to {summary.out} in {summary.seconds:.1f} s"
     )
     return 0
+
+
+def _check_memory(width: int, height: int) -> None:
+    needed, available = width * height * SYNTH_BYTES_PER_PIXEL, available_memory("cpu")
+    if available is not None and needed > available:
+        raise CommandError(
+            f"--resolution {width}x{height} needs about {needed / 1e9:.1f} GB ({width * height} pixels x "
+            f"{SYNTH_BYTES_PER_PIXEL} B), this machine has {available / 1e9:.1f} GB available"
+        )

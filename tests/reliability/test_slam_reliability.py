@@ -103,6 +103,19 @@ def test_preflight_refuses_before_any_work(root: Path, tmp_path: Path, capsys, e
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize(
+    ("extra", "fragment"),
+    [
+        (("--seed", "-1"), "--seed must be in 0..4294967295"),
+        (("--resolution", "100000x100000"), "needs about"),
+    ],
+)
+def test_synth_preflight_refuses_before_any_work(tmp_path: Path, capsys, extra, fragment) -> None:
+    code, err = slam(capsys, "synth", "--out", tmp_path / "s", "--frames", "1", "--quiet", *extra)
+    assert_clean_error(code, err, fragment)
+    assert not (tmp_path / "s").exists()
+
+
 def test_a_config_that_is_not_utf8_is_named(root: Path, tmp_path: Path, capsys) -> None:
     code, err = slam(capsys, "run", "--config", root / "latin1.yaml", "--out", tmp_path / "out", "--quiet")
     assert_clean_error(code, err, "latin1.yaml is not UTF-8 text")
