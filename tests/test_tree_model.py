@@ -229,7 +229,8 @@ def test_group_names_unique_among_siblings_and_well_formed(data):
     problems = problems_of(data)
     assert (
         "$.root.children[0].children[1].name: group name 'structure' repeats sibling "
-        "$.root.children[0].children[0] ('Structure')" in problems
+        "$.root.children[0].children[0] ('Structure') under group 'Large': names that differ only in case, "
+        "whitespace, '_' or '-' are one name" in problems
     )
     assert (
         "$.root.children[1].children[0].name: group name 'Cups/Plates' contains '/', the path separator"

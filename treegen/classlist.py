@@ -8,33 +8,19 @@ name are the same class), and a tree needs at least two classes.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
-import unicodedata
 
 from treegen.errors import TreegenError
-from treegen.model import Leaf, read_utf8
+from treegen.model import Leaf, class_list_sha256, parse_class_id, read_utf8
+from treegen.names import normalize_name
 
-_SEPARATOR_RUNS = re.compile(r"[\s_\-]+")
+# The class-list API; `normalize_name` and `class_list_sha256` live in treegen.names and treegen.model.
+__all__ = ["class_list_sha256", "load_class_list", "normalize_name", "parse_class_list"]
+
 _INTEGER = re.compile(r"[+-]?\d+")
 # A bare line such as "12 chair" is almost always an id separated by spaces instead of a TAB.
 _SPACE_SEPARATED_ID = re.compile(r"\d+\s+\S")
-
-
-def normalize_name(name: str) -> str:
-    """Canonical spelling for comparing names: NFKC, casefolded, runs of whitespace/`_`/`-` -> one space.
-
-    "Base_Cabinet", "base-cabinet " and "base  cabinet" all normalise to "base cabinet".
-    """
-    folded = unicodedata.normalize("NFKC", name).casefold()
-    return _SEPARATOR_RUNS.sub(" ", folded).strip()
-
-
-def class_list_sha256(classes: list[Leaf]) -> str:
-    """sha256 (hex) of the canonical form of a class list: `id<TAB>name<LF>` lines sorted by id, UTF-8."""
-    canonical = "".join(f"{leaf.id}\t{leaf.name}\n" for leaf in sorted(classes, key=lambda leaf: leaf.id))
-    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
 
 
 def load_class_list(path: str | os.PathLike[str]) -> list[Leaf]:
@@ -81,7 +67,7 @@ def _parse_line(line: str, stripped: str, source: str, number: int) -> tuple[int
     id_text, name = fields[0].strip(), fields[1].strip()
     if not _INTEGER.fullmatch(id_text):
         raise TreegenError(f"{where}: class id {id_text!r} is not an integer")
-    class_id = int(id_text)
+    class_id = parse_class_id(id_text, where)
     if class_id < 0:
         raise TreegenError(
             f"{where}: class id {class_id} is negative; ids are the dataset's label ids (>= 1)"

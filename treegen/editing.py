@@ -19,9 +19,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from treegen.classlist import normalize_name
 from treegen.errors import TreegenError
 from treegen.model import Group, Leaf, Tree, TreeValidationError, validate_tree
+from treegen.names import group_key, normalize_name
 
 EditOp = Literal["rename-group", "move", "merge-groups"]
 EDIT_OPS: tuple[EditOp, ...] = ("rename-group", "move", "merge-groups")
@@ -146,8 +146,8 @@ def _merge_children(into: Group, source: Group) -> None:
 
 
 def _same_named_group(parent: Group, name: str) -> Group | None:
-    key = normalize_name(name)
-    return next((c for c in parent.children if isinstance(c, Group) and normalize_name(c.name) == key), None)
+    key = group_key(name)
+    return next((c for c in parent.children if isinstance(c, Group) and group_key(c.name) == key), None)
 
 
 def _prune(chain: tuple[Group, ...]) -> list[str]:
@@ -233,7 +233,7 @@ def _find_class(root: Group, step: str) -> _Located | None:
             elif (
                 child.name == step
                 or normalize_name(child.name) == normalize_name(step)
-                or (step.isdigit() and child.id == int(step))
+                or (step.isdigit() and str(child.id) == step.lstrip("0"))
             ):
                 found.append(_Located((*chain, group), child))
 

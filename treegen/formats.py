@@ -4,8 +4,9 @@ Both formats give every class its path from the top level down, one `(level id, 
 level, the class itself included as the last pair (the paper's 5-level path for `bed` ends in `Bed`).
 A level id is the node's index among its siblings: Hier-SLAM identifies a node by the tuple of ids from
 the top (`read_tree_annotation`) and sizes level l's one-hot block as max(id) + 1, so sibling indices
-give the compact code (n_l) and are what `treegen` writes. On import, siblings are ordered by their ids,
-so files that number nodes uniquely per level import just as well.
+give the compact code (n_l) and are what `treegen` writes and reads: on import, the ids of a node's children
+must be 0, 1, ... n - 1 (a gap would change the codes Hier-SLAM computes from the file, so it is an error
+naming the missing index, never renumbered).
 
 - `replica-json`, Hier-SLAM's `info_semantic_tree.json`: `{"<id>_<name>": [{"<level id>": "<level name>"},
   ...], ...}`, one entry per class in class order. The key is split at its first `_` (Hier-SLAM itself
@@ -37,15 +38,17 @@ import networkx as nx
 
 from treegen import __version__
 from treegen.atomic import atomic_write_text
-from treegen.classlist import class_list_sha256, normalize_name
 from treegen.errors import TreegenError
 from treegen.model import (
+    MAX_LEVELS,
     Group,
     Leaf,
     Problem,
     Provenance,
     Tree,
     TreeValidationError,
+    class_list_sha256,
+    parse_class_id,
     parse_json,
     parse_tree,
     read_utf8,
@@ -53,6 +56,7 @@ from treegen.model import (
     validate_tree,
     walk,
 )
+from treegen.names import normalize_name
 from treegen.schema import json_path
 
 FORMATS = ("tree", "replica-json", "scannet-tsv")
@@ -141,7 +145,7 @@ def scannet_tsv_text(tree: Tree, template: str | None = None, template_source: s
             continue
         if not _LEVEL_ID.fullmatch(cells[0].strip()):
             raise TreegenError(f"{template_source}:{number}: id {cells[0]!r} is not a label id")
-        class_id = int(cells[0])
+        class_id = parse_class_id(cells[0].strip(), f"{template_source}:{number}", "label id")
         cells = (cells + [""] * len(SCANNET_COLUMNS))[: len(SCANNET_COLUMNS)]
         rows.append(cells + (level_cells(class_id) if class_id in paths else empty_levels))
         seen.add(class_id)
@@ -175,7 +179,8 @@ def tree_from_replica_json(
         nodes = _replica_levels(value, where, problems)
         if nodes is not None:
             class_name = match.group(2).strip()
-            entries.append(_Entry(where, int(match.group(1)), class_name, (class_name,), nodes))
+            class_id = parse_class_id(match.group(1), where)
+            entries.append(_Entry(where, class_id, class_name, (class_name,), nodes))
     if problems:
         raise TreeValidationError(source, problems)
     return _build_tree(entries, source, "replica-json", classes, levels, name, names_in_keys=True)
@@ -184,6 +189,9 @@ def tree_from_replica_json(
 def _replica_levels(value: Any, where: str, problems: list[Problem]) -> LevelPath | None:
     if not isinstance(value, list) or not value:
         problems.append(Problem(where, 'expected a non-empty list of {"<level id>": "<level name>"} objects'))
+        return None
+    if len(value) > MAX_LEVELS:
+        problems.append(Problem(where, f"gives {len(value)} levels; a tree has at most {MAX_LEVELS}"))
         return None
     nodes: list[tuple[int, str]] = []
     for index, item in enumerate(value):
@@ -198,7 +206,7 @@ def _replica_levels(value: Any, where: str, problems: list[Problem]) -> LevelPat
         if not isinstance(level_name, str) or not level_name.strip():
             problems.append(Problem(item_where, f"level name {level_name!r} is not a non-empty string"))
             return None
-        nodes.append((int(level_id), level_name.strip()))
+        nodes.append((parse_class_id(level_id, item_where, "level id"), level_name.strip()))
     return tuple(nodes)
 
 
@@ -224,6 +232,10 @@ def tree_from_scannet_tsv(
             f"{source}:1: expected pairs of level id/name columns after the 17 official columns, "
             f"found {len(header) - width} extra columns"
         )
+    if (len(header) - width) // 2 > MAX_LEVELS:
+        raise TreegenError(
+            f"{source}:1: {(len(header) - width) // 2} levels of columns; a tree has at most {MAX_LEVELS}"
+        )
     problems: list[Problem] = []
     entries: list[_Entry] = []
     for number, line in enumerate(lines[1:], start=2):
@@ -238,7 +250,8 @@ def tree_from_scannet_tsv(
         nodes = _tsv_levels(cells[width : len(header)], where, problems)
         if nodes:  # None: bad cells (reported); (): a label that is not in the tree
             category, raw = cells[2].strip(), cells[1].strip()
-            entries.append(_Entry(where, int(cells[0]), category, (category, raw), nodes))
+            class_id = parse_class_id(cells[0].strip(), where, "label id")
+            entries.append(_Entry(where, class_id, category, (category, raw), nodes))
     if problems:
         raise TreeValidationError(source, problems)
     file_levels = [
@@ -266,7 +279,7 @@ def _tsv_levels(cells: list[str], where: str, problems: list[Problem]) -> LevelP
         if not level_name:
             problems.append(Problem(where, f"level {level} has id {level_id} but no name"))
             return None
-        nodes.append((int(level_id), level_name))
+        nodes.append((parse_class_id(level_id, where, f"level {level} id"), level_name))
     return tuple(nodes)
 
 
@@ -301,6 +314,7 @@ def _build_tree(
     names = _class_names(entries, listed, aliases, leaf_level, names_in_keys, problems)
     graph = _import_graph(entries, leaf_level, problems)
     problems += _graph_problems(graph, names)
+    problems += _index_gap_problems(graph, leaf_level)
     if problems:
         raise TreeValidationError(source, problems)
 
@@ -468,6 +482,29 @@ def _graph_problems(graph: nx.DiGraph, names: dict[int, str]) -> list[Problem]:
                     )
                 )
             holder.setdefault(order, (graph.nodes[child]["where"], child[1]))
+    return problems
+
+
+def _index_gap_problems(graph: nx.DiGraph, leaf_level: bool) -> list[Problem]:
+    """Children whose level ids are not 0 .. n - 1 (classes count when the file gives their level)."""
+    problems: list[Problem] = []
+    for parent in graph.nodes:
+        if parent[:1] == ("class",):
+            continue
+        children = [c for c in graph.successors(parent) if leaf_level or c[:1] != ("class",)]
+        orders = sorted({graph.nodes[c]["order"] for c in children})
+        missing = next((index for index, order in enumerate(orders) if order != index), None)
+        if missing is None:
+            continue
+        after = next(c for c in children if graph.nodes[c]["order"] == orders[missing])
+        problems.append(
+            Problem(
+                graph.nodes[after]["where"],
+                f"level id {orders[missing]} under {_group_path(graph, parent)}: index {missing} is missing "
+                f"(the level ids of its {len(orders)} children must be 0 to {len(orders) - 1}, their sibling "
+                "indices; renumbering them would change the codes)",
+            )
+        )
     return problems
 
 

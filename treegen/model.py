@@ -18,9 +18,10 @@ with JSON paths such as `$.root.children[2].children[0].name`.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Union
@@ -31,6 +32,7 @@ from pydantic import ValidationError as PydanticValidationError
 from treegen import __version__
 from treegen.atomic import atomic_write_text
 from treegen.errors import TreegenError
+from treegen.names import group_key, normalize_name
 from treegen.schema import json_path, schema_problems
 
 if TYPE_CHECKING:
@@ -41,13 +43,21 @@ SUPPORTED_SCHEMA_VERSIONS = (1,)
 TREE_KIND = "hierslam.semantic_tree"
 ROOT_ID = "root"  # node id of the virtual root in `Tree.graph()`
 MAX_REPORTED_PROBLEMS = 20
+# Label ids are int64 in slam (torch.long label images and codes).
+MAX_CLASS_ID = 2**63 - 1
+# Levels of a tree, the class level included; Hier-SLAM's trees have 3 to 6. The limit keeps every walk,
+# parse and check of a tree file far inside Python's recursion limit.
+MAX_LEVELS = 64
+# JSON nesting of a tree file with MAX_LEVELS levels: two per level (group object, children list) plus the
+# top object, `root` and a class.
+MAX_JSON_NESTING = 2 * MAX_LEVELS + 4
 
 
 class Leaf(BaseModel):
     """A semantic class: the dataset's own label id and its name."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    id: int = Field(ge=1, description="Dataset label id (0 is void and never a leaf).")
+    id: int = Field(ge=1, le=MAX_CLASS_ID, description="Dataset label id (0 is void and never a leaf).")
     name: str = Field(min_length=1)
 
 
@@ -71,6 +81,22 @@ class Provenance(BaseModel):
     seed: int = 0
     shape_source: str | None = Field(default=None, description="proxy, meshes, ... (geometric level)")
     notes: str | None = None
+
+
+def class_list_sha256(classes: list[Leaf]) -> str:
+    """sha256 (hex) of the canonical form of a class list: `id<TAB>name<LF>` lines sorted by id, UTF-8."""
+    canonical = "".join(f"{leaf.id}\t{leaf.name}\n" for leaf in sorted(classes, key=lambda leaf: leaf.id))
+    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
+
+
+def parse_class_id(digits: str, where: str, what: str = "class id") -> int:
+    """`int(digits)` for digits matched by `[+-]?\\d+`; an id beyond 64 bits is a TreegenError at `where`."""
+    if len(digits.lstrip("+-").lstrip("0")) <= len(str(MAX_CLASS_ID)):
+        value = int(digits)
+        if value <= MAX_CLASS_ID:
+            return value
+    shown = digits if len(digits) <= 40 else f"{digits[:20]}... ({len(digits)} digits)"
+    raise TreegenError(f"{where}: {what} {shown} is beyond 64 bits (at most 2**63 - 1 = {MAX_CLASS_ID})")
 
 
 @dataclass(frozen=True)
@@ -218,7 +244,7 @@ def parse_tree(text: str, source: str = "<string>") -> Tree:
         tree = Tree.model_validate(data)
     except PydanticValidationError as exc:  # the schema should have caught it; report it the same way
         raise TreeValidationError(
-            source, [Problem(json_path(e["loc"]), e["msg"]) for e in exc.errors()]
+            source, [Problem(json_path(e["loc"]), f"{e['msg']} (found {e['input']!r})") for e in exc.errors()]
         ) from None
     validate_tree(tree, source=source)
     return tree
@@ -278,6 +304,8 @@ def parse_json(text: str, source: str) -> Any:
     """`json.loads` that reports syntax errors with line and column and rejects repeated object keys."""
     try:
         data = json.loads(text, object_pairs_hook=_object_hook)
+    except RecursionError:
+        raise _too_deep(source) from None
     except json.JSONDecodeError as exc:
         # The parser stops at the end of the text, or at a string the end of the text cut open.
         at_end = exc.pos >= len(text.rstrip()) or (
@@ -285,10 +313,34 @@ def parse_json(text: str, source: str) -> Any:
         )
         hint = " (the file ends early: truncated?)" if at_end else ""
         raise TreegenError(f"{source}:{exc.lineno}:{exc.colno}: not valid JSON: {exc.msg}{hint}") from None
+    except ValueError as exc:  # an integer of more than 4300 digits
+        raise TreegenError(f"{source}: not valid JSON: {exc}") from None
+    if _nesting(data) > MAX_JSON_NESTING:
+        raise _too_deep(source)
     problems = list(_duplicate_key_problems(data, ()))
     if problems:
         raise TreeValidationError(source, problems)
     return data
+
+
+def _too_deep(source: str) -> TreegenError:
+    return TreegenError(
+        f"{source}: JSON nested more than {MAX_JSON_NESTING} deep; a tree has at most {MAX_LEVELS} levels"
+    )
+
+
+def _nesting(value: Any) -> int:
+    """How deep objects and arrays nest in a parsed JSON value (1 for a flat object), without recursion;
+    stops counting past MAX_JSON_NESTING."""
+    deepest = 0
+    stack = [(value, 1)]
+    while stack and deepest <= MAX_JSON_NESTING:
+        item, depth = stack.pop()
+        children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else None
+        if children is not None:
+            deepest = max(deepest, depth)
+            stack.extend((child, depth + 1) for child in children)
+    return deepest
 
 
 def _duplicate_key_problems(value: Any, parts: tuple[str | int, ...]) -> Iterator[Problem]:
@@ -343,9 +395,6 @@ def validate_tree(tree: Tree, classes: list[Leaf] | None = None, *, source: str 
 
 
 def _semantic_problems(tree: Tree, class_list: list[Leaf] | None) -> list[Problem]:
-    # classlist imports Leaf from this module, so it is imported here, not at the top.
-    from treegen.classlist import class_list_sha256, normalize_name
-
     problems: list[Problem] = []
     problems += _name_problems(tree.name, "$.name", "tree name")
     for index, level in enumerate(tree.levels):
@@ -395,7 +444,7 @@ def _semantic_problems(tree: Tree, class_list: list[Leaf] | None) -> list[Proble
                     where, f"{label} sits at depth {info.depth}; with {depth} levels only classes sit there"
                 )
             )
-        problems += _sibling_problems(node, where, normalize_name)
+        problems += _sibling_problems(node, where, label)
 
     for class_id, (index, leaf) in declared.items():
         if class_id not in placed:
@@ -459,19 +508,21 @@ def _leaf_problems(
     return problems
 
 
-def _sibling_problems(group: Group, where: str, normalize: Callable[[str], str]) -> list[Problem]:
+def _sibling_problems(group: Group, where: str, label: str) -> list[Problem]:
+    """Sibling groups whose names differ only by case, whitespace, `_` or `-` (`group_key`)."""
     problems: list[Problem] = []
     first_index: dict[str, int] = {}
     for index, child in enumerate(group.children):
         if not isinstance(child, Group):
             continue
-        key = normalize(child.name)
+        key = group_key(child.name)
         if key in first_index:
             problems.append(
                 Problem(
                     f"{where}.children[{index}].name",
                     f"group name {child.name!r} repeats sibling {where}.children[{first_index[key]}] "
-                    f"({group.children[first_index[key]].name!r})",
+                    f"({group.children[first_index[key]].name!r}) under {label}: names that differ only "
+                    "in case, whitespace, '_' or '-' are one name",
                 )
             )
         first_index.setdefault(key, index)

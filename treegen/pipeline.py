@@ -39,11 +39,11 @@ import numpy as np
 from tqdm import tqdm
 
 from treegen import __version__
-from treegen.classlist import class_list_sha256, normalize_name
 from treegen.errors import TreegenError
 from treegen.llm.base import LLMBackend, LLMRequest
 from treegen.llm.cache import Origin, answer_from
-from treegen.model import Group, Leaf, Provenance, Tree, validate_tree
+from treegen.model import MAX_LEVELS, Group, Leaf, Provenance, Tree, class_list_sha256, validate_tree
+from treegen.names import group_key, normalize_name
 from treegen.prompts import PromptLibrary
 from treegen.redact import redact
 from treegen.shapes import ShapeEmbedder, cluster_shapes
@@ -108,6 +108,10 @@ def parse_levels(text: str | Sequence[str]) -> tuple[str, ...]:
     )
     if not levels:
         raise TreegenError("--levels is empty; give e.g. size,function,function,geometry")
+    if len(levels) >= MAX_LEVELS:
+        raise TreegenError(
+            f"--levels: {len(levels)} levels; a tree has at most {MAX_LEVELS - 1} above the classes"
+        )
     for index, level in enumerate(levels):
         if level not in STAGES:
             raise TreegenError(
@@ -201,7 +205,7 @@ class GroupingState:
         """Add an answer's items to the groups: only `allowed` items not placed yet, mapped to exact names."""
         by_key = {normalize_name(item): item for item in allowed}
         placed_keys = {normalize_name(item) for item in self.placed}
-        group_by_key = {normalize_name(name): name for name in self.groups}
+        group_by_key = {group_key(name): name for name in self.groups}
         for name, members in pairs:
             for member in members:
                 item = by_key.get(normalize_name(member))
@@ -214,7 +218,7 @@ class GroupingState:
                 if item in self.placed:
                     report.duplicates_dropped += 1
                     continue
-                key = normalize_name(name)
+                key = group_key(name)
                 if key not in group_by_key:
                     group_by_key[key] = name
                     self.groups[name] = []
@@ -334,7 +338,7 @@ def check_group_count(
 ) -> None:
     wanted = {normalize_name(item) for item in items}
     count = len(
-        {normalize_name(name) for name, members in pairs if any(normalize_name(m) in wanted for m in members)}
+        {group_key(name) for name, members in pairs if any(normalize_name(m) in wanted for m in members)}
     )
     if not min_groups <= count <= max_groups:
         asked = (

@@ -7,6 +7,7 @@ and after (a case that is meant to write lists the files it writes).
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import threading
@@ -18,6 +19,8 @@ from pathlib import Path
 import pytest
 
 from treegen.cli import main as treegen_main
+from treegen.formats import SCANNET_COLUMNS
+from treegen.model import Leaf, class_list_sha256
 from treegen.redact import redact
 
 KITCHEN = Path(__file__).resolve().parents[1] / "fixtures" / "trees" / "kitchen.json"
@@ -242,7 +245,9 @@ def test_llm_server_answers(server, tmp_path, capsys, status, content_type, body
 def test_credentials_in_the_base_url_are_redacted(server, tmp_path, capsys):
     address = server(400, "application/json", b'{"error": {"message": "no: {auth}"}}').address
     url = f"http://alice:{URL_PASSWORD}@{address}/v1?key={URL_QUERY_KEY}"
-    case = Case("credentials", lambda d: openai_argv(d, url), 2, f"LLM server http://***@{address}/v1/?key=***")
+    case = Case(
+        "credentials", lambda d: openai_argv(d, url), 2, f"LLM server http://***@{address}/v1/?key=***"
+    )
     err = check(case, tmp_path, capsys)
     for secret in (SECRET, URL_PASSWORD, URL_QUERY_KEY, "alice"):
         assert secret not in err
@@ -270,3 +275,129 @@ def test_log_records_are_redacted(server, tmp_path, capsys):
 )
 def test_redact(text: str, expected: str) -> None:
     assert redact(text) == expected
+
+
+# ------------------------------------------------------------------------------- tree files and lists
+
+
+def kitchen_text() -> str:
+    return KITCHEN.read_text(encoding="utf-8")
+
+
+def kitchen_data() -> dict:
+    return json.loads(kitchen_text())
+
+
+def tree_file(folder: Path, edit: Callable[[dict], object]) -> str:
+    data = kitchen_data()
+    edit(data)
+    return write(folder, "tree.json", json.dumps(data))
+
+
+def deep_tree(levels: int) -> dict:
+    """A valid-looking tree with `levels` levels: a chain of single-child groups above two classes."""
+    data = kitchen_data()
+    classes = [{"id": 1, "name": "wall"}, {"id": 2, "name": "floor"}]
+    node: dict = {"name": "g0", "children": classes}
+    for level in range(1, levels - 1):
+        node = {"name": f"g{level}", "children": [node]}
+    data.update(levels=[f"l{i}" for i in range(levels - 1)] + ["class"], classes=classes)
+    data["root"] = {"name": "root", "children": [node]}
+    data["provenance"]["class_list_sha256"] = class_list_sha256([Leaf(**leaf) for leaf in classes])
+    return data
+
+
+def replica(entries: dict[str, list[tuple[int, str]]]) -> str:
+    return json.dumps({key: [{str(i): name} for i, name in path] for key, path in entries.items()})
+
+
+TSV_HEADER = "\t".join(SCANNET_COLUMNS)
+
+
+def tsv(levels: int) -> str:
+    header = TSV_HEADER + "".join(f"\tl{i}_id\tl{i}_name" for i in range(levels))
+    groups = "".join(f"\t0\tg{j}" for j in range(levels - 1))
+    cells = "\t" * 14  # the official columns after id, raw_category and category, empty
+    rows = [f"{i}\t{name}\t{name}{cells}{groups}\t{i - 1}\t{name}" for i, name in ((1, "wall"), (2, "floor"))]
+    return "\n".join([header, *rows]) + "\n"
+
+
+BIG = str(2**64)
+HUGE = "9" * 5000  # more digits than Python converts to int by default
+
+TREE_CASES = [
+    # deep trees: a stated limit, never a RecursionError
+    Case("64 levels are read", lambda d: ["validate", write(d, "t.json", json.dumps(deep_tree(64)))],
+         0, "OK: "),
+    Case("200 levels", lambda d: ["validate", write(d, "t.json", json.dumps(deep_tree(200)))],
+         2, "JSON nested more than 132 deep; a tree has at most 64 levels"),
+    Case("JSON nested 100000 deep",
+         lambda d: ["show", write(d, "t.json", '{"a": ' + "[" * 100_000 + "]" * 100_000 + "}")],
+         2, "t.json: JSON nested more than 132 deep"),
+    Case("replica-json of 5000 levels", lambda d: ["validate", write(d, "r.json", replica({
+        "1_wall": [(0, f"g{i}") for i in range(4999)] + [(0, "wall")],
+        "2_floor": [(0, f"g{i}") for i in range(4999)] + [(1, "floor")]}))],
+         2, "$[\"1_wall\"]: gives 5000 levels; a tree has at most 64"),
+    Case("scannet-tsv of 100 levels", lambda d: ["validate", write(d, "t.tsv", tsv(100))],
+         2, "t.tsv:1: 100 levels of columns; a tree has at most 64"),
+    Case("scannet-tsv of 3 levels", lambda d: ["validate", write(d, "t.tsv", tsv(3))], 0, "OK: "),
+    Case("--levels of 100", lambda d: build_argv(d, "--levels", "size," + ",".join(["function"] * 99)),
+         2, "--levels: 100 levels; a tree has at most 63 above the classes"),
+    # class ids beyond 64 bits
+    Case("class list id 2**64",
+         lambda d: ["build", "--classes", write(d, "c.txt", f"1\ta\n{BIG}\tb\n"), "--llm", "offline"],
+         2, f"c.txt:2: class id {BIG} is beyond 64 bits"),
+    Case("class list id of 5000 digits",
+         lambda d: ["build", "--classes", write(d, "c.txt", f"1\ta\n{HUGE}\tb\n"), "--llm", "offline"],
+         2, "c.txt:2: class id 99999999999999999999... (5000 digits) is beyond 64 bits"),
+    Case("tree file id 2**63",
+         lambda d: ["validate", tree_file(d, lambda t: t["classes"][0].update(id=2**63))],
+         2, f"$.classes[0].id: Input should be less than or equal to {2**63 - 1} (found {2**63})"),
+    Case("tree file id of 5000 digits",
+         lambda d: ["show", write(d, "t.json", kitchen_text().replace('"id": 1,', f'"id": {HUGE},'))],
+         2, "t.json: not valid JSON: Exceeds the limit"),
+    Case("replica-json class id 2**64", lambda d: ["validate", write(d, "r.json", replica({
+        "1_wall": [(0, "G"), (0, "wall")], f"{BIG}_floor": [(0, "G"), (1, "floor")]}))],
+         2, f"$[\"{BIG}_floor\"]: class id {BIG} is beyond 64 bits"),
+    Case("replica-json level id 2**64", lambda d: ["validate", write(d, "r.json", replica({
+        "1_wall": [(0, "G"), (0, "wall")], "2_floor": [(0, "G"), (int(BIG), "floor")]}))],
+         2, f"$[\"2_floor\"][1]: level id {BIG} is beyond 64 bits"),
+    Case("scannet-tsv label id 2**64",
+         lambda d: ["validate", write(d, "t.tsv", tsv(2).replace("\n2\t", f"\n{BIG}\t"))],
+         2, f"t.tsv:3: label id {BIG} is beyond 64 bits"),
+    Case("edit a class named by an odd digit",
+         lambda d: ["edit", kitchen(d), "--move", "\u00b2", "Small/Tableware"],
+         2, "\u00b2"),
+    # tree rules
+    Case("replica-json index gap", lambda d: ["validate", write(d, "r.json", replica({
+        "1_wall": [(0, "G"), (0, "wall")], "2_floor": [(0, "G"), (2, "floor")]}))],
+         2, "$[\"2_floor\"]: level id 2 under root/G: index 1 is missing"),
+    Case("replica-json group index gap", lambda d: ["convert", write(d, "r.json", replica({
+        "1_wall": [(1, "A"), (0, "wall")], "2_floor": [(2, "B"), (0, "floor")]})), str(d / "out.json")],
+         2, "$[\"1_wall\"]: level id 1 under root: index 0 is missing"),
+    Case("sibling groups differ by '_'", lambda d: ["validate", write(d, "r.json", replica({
+        "1_wall": [(0, "Big_Items"), (0, "wall")], "2_floor": [(1, "BigItems"), (0, "floor")]}))],
+         2, "group name 'BigItems' repeats sibling $.root.children[0] ('Big_Items') under root"),
+    Case("sibling groups differ by space and case", lambda d: ["validate", tree_file(
+        d, lambda t: t["root"]["children"][1]["children"][1].update(name="table ware"))],
+         2, "group name 'table ware' repeats sibling $.root.children[1].children[0] ('Tableware') under "
+            "group 'Small'"),
+    Case("sibling groups differ by '-'",
+         lambda d: ["edit", kitchen(d), "--rename-group", "Small/Lighting", "Table-ware"],
+         2, "'Small' already has a group called 'Tableware'"),
+    # not UTF-8: the file and the byte
+    Case("class list not UTF-8",
+         lambda d: ["build", "--classes", write(d, "c.txt", b"chair\ntab\xffle\n"), "--llm", "offline"],
+         2, "c.txt:2: not valid UTF-8 (byte 0xff at byte 3 of the line, byte 9 of the file)"),
+    Case("tree file not UTF-8",
+         lambda d: ["show", write(d, "t.json", KITCHEN.read_bytes().replace(b'"wall"', b'"w\xe9ll"'))],
+         2, "not valid UTF-8 (byte 0xe9 at byte"),
+    Case("template not UTF-8",
+         lambda d: ["convert", kitchen(d), str(d / "o.tsv"), "--template", write(d, "tpl.tsv", b"id\t\xc3(")],
+         2, "tpl.tsv:1: not valid UTF-8 (byte 0xc3 at byte 3 of the line, byte 3 of the file)"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", TREE_CASES, ids=lambda case: case.name)
+def test_tree_inputs(case: Case, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    check(case, tmp_path, capsys)
