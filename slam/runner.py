@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import os
-import pickle
 import shutil
 import signal
 import statistics
@@ -680,17 +679,23 @@ def read_checkpoint(path: Path, error: type[TreegenError] = RunError) -> dict:
         raise error(f"checkpoint {path} is empty (0 bytes): its save did not complete; start a new run")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        raise error(
-            f"checkpoint {path} holds objects other than tensors and plain data; it was not written by "
-            "`slam run` and is not loaded"
-        ) from None
     except Exception as exc:  # noqa: BLE001 - torch raises many types for truncated or foreign files
+        if "Weights only load failed" in str(exc) and _is_zip(path):
+            raise error(
+                f"checkpoint {path} holds objects other than tensors and plain data; it was not written by "
+                "`slam run` and is not loaded"
+            ) from None
         raise error(f"checkpoint {path} is damaged or not a PyTorch file ({_first_line(exc)})") from None
     missing = [key for key in CHECKPOINT_KEYS if not isinstance(state, dict) or key not in state]
     if missing:
         raise error(f"{path} is not a `slam run` checkpoint (missing {', '.join(missing)})")
     return state
+
+
+def _is_zip(path: Path) -> bool:
+    """torch.save's format is a zip archive; other bytes are no checkpoint at all."""
+    with open(path, "rb") as f:
+        return f.read(4) == b"PK\x03\x04"
 
 
 def _first_line(exc: Exception) -> str:

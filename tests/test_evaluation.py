@@ -266,4 +266,4 @@ def test_eval_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "checkpoint.pt: no checkpoint" in capsys.readouterr().err
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     assert slam("eval", str(tmp_path)) == 2
-    assert "cannot read checkpoint" in capsys.readouterr().err
+    assert "is damaged or not a PyTorch file" in capsys.readouterr().err
