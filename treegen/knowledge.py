@@ -230,7 +230,6 @@ KEYWORDS: tuple[tuple[str, str], ...] = (
 )
 
 _WORD_SPLIT = re.compile(r"[\s_\-/.,;:]+")
-_PARENTHESISED = re.compile(r"\([^)]*\)")
 _NUMBER_SUFFIX = re.compile(r"#\d+$")
 
 
@@ -242,8 +241,19 @@ def normalise_name(name: str) -> str:
     """
     text = unicodedata.normalize("NFKC", name).casefold().strip()
     text = _NUMBER_SUFFIX.sub("", text)
-    text = _PARENTHESISED.sub(" ", text)
+    text = _drop_parenthesised(text)
     return " ".join(part for part in _WORD_SPLIT.split(text) if part)
+
+
+def _drop_parenthesised(text: str) -> str:
+    """Each `(...)` (from a `(` to the next `)`) replaced by a space, in linear time (the regex
+    `\\([^)]*\\)` takes quadratic time on a name of many unclosed `(`)."""
+    parts: list[str] = []
+    start = 0
+    while (opening := text.find("(", start)) != -1 and (closing := text.find(")", opening)) != -1:
+        parts += [text[start:opening], " "]
+        start = closing + 1
+    return "".join(parts) + text[start:]
 
 
 def symmetry_axis(dims: tuple[float, float, float]) -> int:
@@ -381,6 +391,11 @@ class KnowledgeBase:
             raise TreegenError(f"knowledge table lacks the synonym targets {', '.join(unknown_targets)}")
         self._rows = rows
         self._compound_keys = frozenset(k for k in rows if " " not in k and len(k) >= _MIN_COMPOUND_PART)
+        self._longest_compound = max(map(len, self._compound_keys), default=0)
+        # No phrase with more letters than this can be a row, a synonym or a plural of one (a plural adds
+        # at most 2 letters: "ies" for "y"); longer phrases are never built, so a lookup takes time linear
+        # in the name.
+        self._max_letters = max(map(len, [*rows, *SYNONYMS]), default=0) + 2
         self._memo: dict[str, ClassFacts] = {}
         self._direct_memo: dict[str, tuple[str, str] | None] = {}
 
@@ -425,6 +440,8 @@ class KnowledgeBase:
         return found
 
     def _direct_uncached(self, key: str) -> tuple[str, str] | None:
+        if len(key) - key.count(" ") > self._max_letters:
+            return None
         if key in self._rows:
             return key, "table"
         if key in SYNONYMS:
@@ -455,12 +472,13 @@ class KnowledgeBase:
         found = self._head_noun(words)
         if found is not None:
             return self._facts(key, found[0], "rule:head-noun")
-        for phrase in _inner_phrases(words):
+        for phrase in _inner_phrases(words, self._max_letters):
             found = self._direct(phrase)
             if found is not None:
                 return self._facts(key, found[0], "rule:word")
         for word in reversed(words):
-            for start in range(1, len(word) - _MIN_COMPOUND_PART + 1):
+            first = max(1, len(word) - self._longest_compound)  # longer tails are no compound key
+            for start in range(first, len(word) - _MIN_COMPOUND_PART + 1):
                 if word[start:] in self._compound_keys:
                     return self._facts(key, word[start:], "rule:compound")
         for word in reversed(words):
@@ -472,18 +490,32 @@ class KnowledgeBase:
 
     def _head_noun(self, words: list[str]) -> tuple[str, str] | None:
         """The longest proper tail of `words` that `_direct` knows."""
+        letters = _letters_before(words)
         for start in range(1, len(words)):
+            if letters[-1] - letters[start] > self._max_letters:
+                continue
             found = self._direct(" ".join(words[start:]))
             if found is not None:
                 return found
         return None
 
 
-def _inner_phrases(words: list[str]) -> Iterator[str]:
-    """Runs of words that do not end the name: longest first, then rightmost first."""
-    for length in range(len(words) - 1, 0, -1):
+def _letters_before(words: list[str]) -> list[int]:
+    """Prefix sums: entry i is the number of letters in words[:i]."""
+    sums = [0]
+    for word in words:
+        sums.append(sums[-1] + len(word))
+    return sums
+
+
+def _inner_phrases(words: list[str], max_letters: int) -> Iterator[str]:
+    """Runs of words that do not end the name, of at most `max_letters` letters: longest first, then
+    rightmost first."""
+    letters = _letters_before(words)
+    for length in range(min(len(words) - 1, max_letters), 0, -1):
         for start in range(len(words) - 1 - length, -1, -1):
-            yield " ".join(words[start : start + length])
+            if letters[start + length] - letters[start] <= max_letters:
+                yield " ".join(words[start : start + length])
 
 
 def _renamed(facts: ClassFacts, name: str) -> ClassFacts:

@@ -11,6 +11,7 @@ import json
 import logging
 import shutil
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -401,3 +402,24 @@ TREE_CASES = [
 @pytest.mark.parametrize("case", TREE_CASES, ids=lambda case: case.name)
 def test_tree_inputs(case: Case, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     check(case, tmp_path, capsys)
+
+
+# ------------------------------------------------------------------------------------- input sizes
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        " ".join(f"word{i % 97}" for i in range(100_000)),  # 1 MB of words: phrase and head-noun rules
+        "x" * 1_000_000,  # one 1 MB word: the compound rule
+        "(" * 1_000_000,  # unclosed parentheses: the remark rule
+    ],
+    ids=["words", "one word", "parentheses"],
+)
+def test_a_megabyte_class_name_builds_in_linear_time(name: str, tmp_path: Path, capsys) -> None:
+    """Name resolution used to take time cubic in the name (30 kB: 52 s); 1 MB now takes well under 1 s."""
+    classes = write(tmp_path, "classes.txt", f"chair\ntable\n{name}\n")
+    started = time.monotonic()
+    code = treegen_main(["build", "--classes", classes, "--llm", "offline", "-o", str(tmp_path / "t.json")])
+    assert code == 0, capsys.readouterr().err
+    assert time.monotonic() - started < 60
