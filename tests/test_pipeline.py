@@ -176,7 +176,31 @@ def test_an_item_the_backend_never_places_is_a_clear_error():
         build(ScriptedBackend(fallback=never_lamp), max_rounds=3)
     message = str(info.value)
     assert "size grouping of all classes" in message
-    assert "1 item(s) still missing after 3 re-prompts: lamp" in message
+    assert "1 item(s) still missing after 3 re-prompts (3 requests, all answered by the backend): " in message
+    assert message.endswith(": lamp")
+
+
+def test_re_prompts_answered_by_the_cache_say_so(tmp_path: Path):
+    """A re-prompt that repeats an earlier request is answered by the cache, not the model; the message
+    says how many answers really came from the backend."""
+
+    def never_lamp(request: LLMRequest) -> str:
+        groups = honest_answer(request).items()
+        return json.dumps({name: [m for m in members if m != "lamp"] or ["x"] for name, members in groups})
+
+    cache = tmp_path / "cache"
+    with pytest.raises(TreegenError) as info:
+        build(ResponseCache(cache, "record", ScriptedBackend(fallback=never_lamp)))
+    assert (
+        "after 5 re-prompts (5 requests: 4 answers replayed from the response cache, 1 by the backend)"
+        in str(info.value)
+    )
+    with pytest.raises(TreegenError) as info:
+        build(ResponseCache(cache, "replay"))
+    assert (
+        "after 5 re-prompts (all 5 answers replayed from the response cache; the backend was not asked again)"
+        in str(info.value)
+    )
 
 
 def test_missing_items_deep_in_the_tree_name_the_parent_path():

@@ -258,6 +258,7 @@ class Grouper:
         state = GroupingState(tuple(items))
         pairs = self.ask(stage, list(items), context, where, first=True)
         state.merge(pairs, items, self.report)
+        requests_before, cached_before = self.report.requests, self.report.cached
         for _ in range(self.options.max_rounds):
             pending = state.pending()
             if not pending:
@@ -272,9 +273,12 @@ class Grouper:
             state.merge(self.ask(stage, pending, follow_up, where, first=False), pending, self.report)
         pending = state.pending()
         if pending:
+            answers = describe_answers(
+                self.report.requests - requests_before, self.report.cached - cached_before
+            )
             raise TreegenError(
-                f"{where}: {len(pending)} item(s) still missing after {self.options.max_rounds} re-prompts: "
-                f"{', '.join(pending)}"
+                f"{where}: {len(pending)} item(s) still missing after {self.options.max_rounds} re-prompts "
+                f"({answers}): {preview(pending)}"
             )
         return state.ordered_groups()
 
@@ -351,6 +355,16 @@ def restrict_clusters(clusters: dict[str, list[str]], items: Sequence[str]) -> d
     keep = set(items)
     restricted = {name: [m for m in members if m in keep] for name, members in clusters.items()}
     return {name: members for name, members in restricted.items() if members}
+
+
+def describe_answers(requests: int, cached: int) -> str:
+    """What the re-prompts really did: how many answers the backend gave and how many the cache replayed."""
+    if requests == cached:
+        return f"all {requests} answers replayed from the response cache; the backend was not asked again"
+    if cached == 0:
+        return f"{requests} requests, all answered by the backend"
+    fresh = requests - cached
+    return f"{requests} requests: {cached} answers replayed from the response cache, {fresh} by the backend"
 
 
 def preview(items: Sequence[str], limit: int = 5) -> str:
