@@ -26,13 +26,20 @@ def build_command_parser(
     return parser
 
 
+def os_error_message(exc: OSError) -> str:
+    """`path: reason` of an OS error, e.g. `out.json: File too large`."""
+    reason = exc.strerror or str(exc)
+    return f"{exc.filename}: {reason}" if exc.filename else f"{reason} (errno {exc.errno})"
+
+
 def run_command_line(
     parser: argparse.ArgumentParser, argv: Sequence[str] | None, interrupted_message: str = "interrupted"
 ) -> int:
     """Parse `argv`, run the chosen command and map its outcome to an exit code.
 
     0 or the command's own code on success (also 0 when the reader of stdout went away, e.g. `... | head`),
-    2 for a user-facing `TreegenError` (printed as `<prog> <command>: error: ...`), 130 for Ctrl-C.
+    2 for a user-facing `TreegenError` or an OS error (printed as `<prog> <command>: error: ...`), 130 for
+    Ctrl-C.
     Messages and log records are redacted (`treegen.redact`).
     """
     redact_logs()
@@ -47,6 +54,9 @@ def run_command_line(
         # The reader went away; not an error of ours.
         sys.stderr.close()
         return 0
+    except OSError as exc:  # the system refused a read or write that no check reported (e.g. a full disk)
+        print(f"{where}: error: {redact(os_error_message(exc))}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"{where}: {interrupted_message}", file=sys.stderr)
         return 130

@@ -7,9 +7,13 @@ and after (a case that is meant to write lists the files it writes).
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
+import os
 import shutil
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -423,3 +427,38 @@ def test_a_megabyte_class_name_builds_in_linear_time(name: str, tmp_path: Path, 
     code = treegen_main(["build", "--classes", classes, "--llm", "offline", "-o", str(tmp_path / "t.json")])
     assert code == 0, capsys.readouterr().err
     assert time.monotonic() - started < 60
+
+
+# --------------------------------------------------------------------------------------- full disk
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        lambda d: build_argv(d, "-o", str(d / "out.json")),
+        lambda d: ["convert", kitchen(d), str(d / "out.json")],
+        lambda d: ["edit", kitchen(d), "--move", "lamp", "Small/Tableware"],
+    ],
+    ids=["build", "convert", "edit in place"],
+)
+def test_a_full_disk_is_one_line_and_changes_nothing(argv, tmp_path, capsys, monkeypatch) -> None:
+    def no_room(fd: int) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", no_room)  # what atomic_open calls before it renames the file in place
+    case = Case("full disk", argv, 2, "cannot write: No space left on device (no room: free disk space")
+    check(case, tmp_path, capsys)
+    assert not list(tmp_path.glob(".*.tmp"))  # the temporary file is gone
+
+
+def test_a_file_size_limit_is_one_line_and_changes_nothing(tmp_path: Path) -> None:
+    """A real short write (`ulimit -f`): Python ignores SIGXFSZ, so the write fails with EFBIG."""
+    out = write(tmp_path, "out.json", "my old tree\n")
+    convert = f"{sys.executable} -m treegen.cli convert {KITCHEN} {out} --to tree --overwrite"
+    command = f"ulimit -f 1; exec {convert}"
+    done = subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr and len(done.stderr.splitlines()) == 1, done.stderr
+    assert done.stderr.startswith("treegen convert: error: ") and "File too large" in done.stderr
+    assert Path(out).read_text(encoding="utf-8") == "my old tree\n"
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["out.json"]
