@@ -385,6 +385,10 @@ class LoopConfig:
     """Gauss-Newton iterations per pyramid level (each stops early on a negligible step)."""
     icp_distance_m: float = 0.1
     """Correspondences farther apart than this are ignored while registering (projective association)."""
+    photometric_weight: float = 0.3
+    """Weight of the registration's photometric term in metres per grey level (Open3D's hybrid odometry
+    weighs it similarly): it constrains the slides along walls and floors that depth alone leaves free;
+    0 registers depth only."""
     inlier_distance_m: float = 0.02
     """A valid pixel of the current keyframe is an inlier when its point-to-plane distance after
     registration is below this (a pixel's footprint at a few metres on the CPU presets' images)."""
@@ -430,7 +434,7 @@ class LoopConfig:
             "max_rmse_m", "max_correction_m", "max_correction_deg", "odometry_sigma_m",
             "odometry_sigma_deg", "loop_sigma_m", "loop_sigma_deg", "kernel_width",
         )  # fmt: skip
-        _check_non_negative(self, "refine_iterations")
+        _check_non_negative(self, "refine_iterations", "photometric_weight")
         _check_unit_interval(self, "min_inlier_fraction")
         _check_choice(self, "robust_kernel", ("huber", "cauchy"))
         if not -1.0 <= self.min_similarity <= 1.0:

@@ -158,19 +158,26 @@ def register_depth(
     camera: Camera,
     initial: Tensor,  # [4, 4] float64 query in match
     config: LoopConfig,
+    colors: tuple[Tensor, Tensor] | None = None,  # ([3, H, W] query, [3, H, W] match) in [0, 1]
 ) -> Registration:
     """Projective point-to-plane ICP (KinectFusion): query pixels back-projected, moved by the estimate,
     projected into the match image and compared with its vertex there along its normal; Gauss-Newton on the
-    left twist (slam.pose), coarse to fine over `icp_levels` pixel strides. Inliers are counted at the
-    finest level against `inlier_distance_m`."""
+    left twist (slam.pose), coarse to fine over `icp_levels` pixel strides. With `colors`, a photometric
+    term (grey of the match image at the projection minus the query pixel's, weighted by
+    `config.photometric_weight` metres per grey level) joins it, as in Open3D's hybrid RGB-D odometry: it
+    holds the motions a planar scene leaves free. Inliers are counted at the finest level against
+    `inlier_distance_m`."""
     relative = initial.double().clone()
     steps = 0
+    eye = 1e-9 * torch.eye(6, dtype=torch.float64)
     for level in reversed(range(config.icp_levels)):
         stride = 2**level
         source = _vertices(query_depth, camera, stride)
         target = _vertices(match_depth, camera, stride)
-        points = source[source[..., 2] > 0]
+        valid = source[..., 2] > 0
+        points = source[valid]
         normals = _normals(target)
+        photometric = None if colors is None else _Photometric.at(colors, valid, stride)
         for _ in range(config.icp_iterations):
             moved, residual, jacobian_normal, ok = _associate(
                 points, relative, target, normals, camera, stride, config.icp_distance_m
@@ -180,8 +187,15 @@ def register_depth(
             n, p, r = jacobian_normal[ok], moved[ok], residual[ok]
             jacobian = torch.einsum("ni,nij->nj", n, point_twist_jacobian(p))  # [M, 6]
             weights = (config.inlier_distance_m / r.abs().clamp(min=1e-12)).clamp(max=1.0)  # Huber IRLS
-            hessian = jacobian.T @ (weights[:, None] * jacobian) + 1e-9 * torch.eye(6, dtype=torch.float64)
-            step = -torch.linalg.solve(hessian, jacobian.T @ (weights * r))
+            hessian = jacobian.T @ (weights[:, None] * jacobian) + eye
+            gradient = jacobian.T @ (weights * r)
+            if photometric is not None:
+                rows, residual_p = photometric.linearised(moved[ok], ok, camera, stride)
+                rows, residual_p = config.photometric_weight * rows, config.photometric_weight * residual_p
+                weights_p = (config.inlier_distance_m / residual_p.abs().clamp(min=1e-12)).clamp(max=1.0)
+                hessian = hessian + rows.T @ (weights_p[:, None] * rows)
+                gradient = gradient + rows.T @ (weights_p * residual_p)
+            step = -torch.linalg.solve(hessian, gradient)
             relative = se3_exp(step) @ relative
             steps += 1
             if float(torch.linalg.norm(step)) < STEP_TOLERANCE:
@@ -196,6 +210,57 @@ def register_depth(
     count = int(inliers.sum())
     rmse = float(torch.sqrt((residual[inliers] ** 2).mean())) if count else math.inf
     return Registration(relative, count / max(len(points), 1), rmse, steps)
+
+
+@dataclass(frozen=True)
+class _Photometric:
+    """The grey images of one pyramid level: the query's at its valid pixels, the match's with gradients."""
+
+    query: Tensor  # [N] grey of the query points (the valid pixels, row-major)
+    match: Tensor  # [3, h, w] grey, d/du, d/dv of the match image on the level's grid
+
+    @classmethod
+    def at(cls, colors: tuple[Tensor, Tensor], valid: Tensor, stride: int) -> _Photometric:
+        query, match = (_grey(color, stride) for color in colors)
+        du = torch.zeros_like(match)
+        dv = torch.zeros_like(match)
+        du[:, 1:-1] = 0.5 * (match[:, 2:] - match[:, :-2])
+        dv[1:-1] = 0.5 * (match[2:] - match[:-2])
+        return cls(query[valid], torch.stack([match, du, dv]))
+
+    def linearised(
+        self, moved: Tensor, ok: Tensor, camera: Camera, stride: int  # [M, 3] match-camera points, [N] bool
+    ) -> tuple[Tensor, Tensor]:  # rows [M, 6] d residual / d twist, residual [M]
+        """grey_match(pi(p)) - grey_query at the associated points, and its Jacobian through the projection
+        (level pixels: (f (x / z) + c) / stride)."""
+        x, y, z = moved.unbind(1)
+        u = (camera.fx * x / z + camera.cx) / stride
+        v = (camera.fy * y / z + camera.cy) / stride
+        h, w = self.match.shape[-2:]
+        grid = torch.stack([2 * u / max(w - 1, 1) - 1, 2 * v / max(h - 1, 1) - 1], dim=-1)  # align_corners
+        sampled = F.grid_sample(
+            self.match[None], grid[None, None].to(self.match), align_corners=True, padding_mode="border"
+        )[0, :, 0]  # [3, M]
+        grey, du, dv = sampled.double()
+        d_pixel = torch.stack(
+            [
+                torch.stack([camera.fx / z, torch.zeros_like(z), -camera.fx * x / z**2], dim=1) / stride,
+                torch.stack([torch.zeros_like(z), camera.fy / z, -camera.fy * y / z**2], dim=1) / stride,
+            ],
+            dim=1,
+        )  # [M, 2, 3]
+        image_gradient = torch.stack([du, dv], dim=1)[:, None, :]  # [M, 1, 2]
+        rows = (image_gradient @ d_pixel @ point_twist_jacobian(moved))[:, 0]  # [M, 6]
+        return rows, grey - self.query[ok]
+
+
+def _grey(color: Tensor, stride: int) -> Tensor:  # [3, H, W] -> [h, w] float64, averaged over stride blocks
+    grey = color.double().cpu().mean(dim=0, keepdim=True)[None]
+    if stride > 1:
+        height, width = grey.shape[-2:]
+        pad = (0, (-width) % stride, 0, (-height) % stride)
+        grey = F.avg_pool2d(F.pad(grey, pad, mode="replicate"), stride)
+    return grey[0, 0]
 
 
 def _vertices(depth: Tensor, camera: Camera, stride: int) -> Tensor:  # [1, H, W] -> [h, w, 3] float64
@@ -402,8 +467,9 @@ class LoopCloser:
                 self.decisions.append(LoopDecision(**decision, relative=candidate.initial, accepted=False,
                                                    reason=candidate.reason))  # fmt: skip
                 continue
+            colors = (newest.color, keyframes[k].color) if config.photometric_weight > 0 else None
             registration = register_depth(
-                newest.depth, keyframes[k].depth, self.camera, candidate.initial, config
+                newest.depth, keyframes[k].depth, self.camera, candidate.initial, config, colors
             )
             ok, reason = verify(registration, candidate.initial, config)
             self.decisions.append(

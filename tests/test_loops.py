@@ -27,7 +27,8 @@ from slam.loops import (
     verify,
 )
 from slam.pose import invert_pose, pose_distance, se3_exp
-from slam.synth.room import build_room, camera_path, render_view, synth_camera
+from slam.synth.room import build_room, camera_path, loop_path, render_view, synth_camera
+from slam.synth.sensor import add_depth_noise
 
 EYE = torch.eye(4, dtype=torch.float64)
 
@@ -421,3 +422,29 @@ def test_run_on_a_closed_lap_writes_consistent_loops(tmp_path) -> None:
         assert candidate["query_position"] - candidate["match_position"] >= 30
         assert len(candidate["relative"]) == 4 and candidate["reason"]
     assert (out / "trajectory.png").exists() and (out / "metrics.json").exists()
+
+
+def test_the_photometric_term_holds_a_slide_that_noisy_depth_leaves_free():
+    """A view facing a wall 6 cm / 2 cm to the side of another, both with Kinect depth noise: depth-only ICP
+    slides by cm, the hybrid registration (colour too) stays within 2 mm."""
+    room, camera = build_room(0), synth_camera(160, 120)
+    c2w = loop_path(120, 0)[0]
+    shift = np.eye(4)
+    shift[:2, 3] = (0.06, 0.02)
+    views = []
+    for index, pose in enumerate((c2w, c2w @ shift)):
+        color, depth, _ = render_view(room, pose, camera)
+        noisy = add_depth_noise(depth.astype(np.float64), 1.0, 0, index)
+        image = torch.from_numpy(color).float().permute(2, 0, 1)
+        views.append((image, torch.from_numpy(noisy).float()[None]))
+    (match_color, match_depth), (query_color, query_depth) = views
+    truth = torch.from_numpy(shift)
+    errors = {}
+    for weight in (0.0, LoopConfig().photometric_weight):
+        colors = (query_color, match_color) if weight > 0 else None
+        registration = register_depth(
+            query_depth, match_depth, camera, EYE, LoopConfig(photometric_weight=weight), colors
+        )
+        errors[weight] = float((torch.linalg.inv(truth) @ registration.relative)[:3, 3].norm())
+    assert errors[0.0] > 0.01  # the wall lets depth slide
+    assert errors[LoopConfig().photometric_weight] < 0.002, errors
