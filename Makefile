@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/treegen build --classes classes/replica.txt --llm replay -o outputs/demo/replica_v2.json
+	$(VENV)/bin/treegen build --classes classes/replica.txt --llm replay -o outputs/demo/replica_v2.json --overwrite
 	$(VENV)/bin/treegen show outputs/demo/replica_v2.json
 	rm -rf outputs/demo/run
 	$(VENV)/bin/slam run --tree outputs/demo/replica_v2.json --codec onehot --out outputs/demo/run

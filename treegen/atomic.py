@@ -61,6 +61,8 @@ def atomic_open(
                 f.flush()
                 os.fsync(f.fileno())
             except OSError as exc:
+                with contextlib.suppress(OSError):  # the close would fail the same way and replace this error
+                    f.close()
                 raise _cannot_write(target, exc) from None
         try:
             os.replace(tmp, target)
