@@ -366,16 +366,31 @@ def optimize_pose_graph(
     odometry = _sigmas(config.odometry_sigma_deg, config.odometry_sigma_m)
     for k in range(len(poses) - 1):
         graph.add(gtsam.BetweenFactorPose3(k, k + 1, poses[k].between(poses[k + 1]), odometry))
-    if config.robust_kernel == "huber":
-        kernel = gtsam.noiseModel.mEstimator.Huber.Create(config.kernel_width)
-    else:
-        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(config.kernel_width)
-    robust = gtsam.noiseModel.Robust.Create(kernel, _sigmas(config.loop_sigma_deg, config.loop_sigma_m))
     for edge in loops:
         measured = gtsam.Pose3(edge.relative.double().cpu().numpy())
-        graph.add(gtsam.BetweenFactorPose3(edge.match, edge.query, measured, robust))
+        noise = gtsam.noiseModel.Robust.Create(
+            _kernel(config, loop_kernel_width(abs(edge.query - edge.match), config)),
+            _sigmas(config.loop_sigma_deg, config.loop_sigma_m),
+        )
+        graph.add(gtsam.BetweenFactorPose3(edge.match, edge.query, measured, noise))
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
     return torch.from_numpy(np.stack([result.atPose3(k).matrix() for k in range(len(poses))]))
+
+
+def loop_kernel_width(span: int, config: LoopConfig) -> float:
+    """The robust kernel's width for a loop over `span` odometry edges, in loop sigmas: `kernel_width`,
+    widened to cover the drift the chain may have gathered (3 sqrt(span) odometry sigmas), so a true loop
+    after a long drift keeps its pull while a loop far outside what the chain allows still loses it."""
+    chain = 3.0 * math.sqrt(span) * max(
+        config.odometry_sigma_m / config.loop_sigma_m, config.odometry_sigma_deg / config.loop_sigma_deg
+    )
+    return max(config.kernel_width, chain)
+
+
+def _kernel(config: LoopConfig, width: float) -> gtsam.noiseModel.mEstimator.Base:
+    if config.robust_kernel == "huber":
+        return gtsam.noiseModel.mEstimator.Huber.Create(width)
+    return gtsam.noiseModel.mEstimator.Cauchy.Create(width)
 
 
 def _sigmas(degrees: float, metres: float) -> gtsam.noiseModel.Diagonal:

@@ -20,6 +20,7 @@ from slam.loops import (
     cosine_similarity,
     frame_corrections,
     keyframe_descriptor,
+    loop_kernel_width,
     move_points,
     optimize_pose_graph,
     register_depth,
@@ -188,9 +189,16 @@ def test_the_robust_kernel_keeps_a_false_loop_from_bending_the_trajectory() -> N
     both = optimize_pose_graph(estimate, [loop, false], config)
     assert end_error(both, truth) < 0.01  # measured 0.3 cm
     alone = optimize_pose_graph(estimate, [false], config)
-    assert end_error(alone, truth) < end_error(estimate, truth) + 0.03  # 31.2 cm vs 29.6 cm drifted
+    # The kernel is widened to the drift 20 edges may gather (loop_kernel_width): 37.6 cm vs 29.6 cm
+    assert end_error(alone, truth) < end_error(estimate, truth) + 0.1
     squared = optimize_pose_graph(estimate, [false], replace(config, robust_kernel="huber"))
     assert end_error(squared, truth) > 1.0  # Huber: 1.25 m
+
+
+def test_the_kernel_widens_with_the_drift_a_loop_spans() -> None:
+    config = LoopConfig()
+    assert loop_kernel_width(1, config) == config.kernel_width
+    assert loop_kernel_width(40, config) == pytest.approx(3 * math.sqrt(40) * 0.5)  # sigmas 1 cm vs 2 cm
 
 
 def test_the_graph_can_hold_any_keyframe() -> None:
