@@ -39,7 +39,7 @@ from torch import Tensor
 
 from slam.config import LoopConfig
 from slam.keyframes import Keyframe, overlap_fraction, sample_points
-from slam.pose import invert_pose, point_twist_jacobian, pose_distance, se3_exp
+from slam.pose import invert_pose, orthonormalize, point_twist_jacobian, pose_distance, se3_exp
 from slam.render import Camera
 
 GREY_WEIGHTS = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma
@@ -507,7 +507,8 @@ class LoopCloser:
         corrections = optimised @ world_to_camera
         corrections = invert_pose(corrections[query]) @ corrections  # the prior holds it to ~1e-6
         corrections[query] = torch.eye(4, dtype=torch.float64)
-        return corrections
+        # Exact rotations: corrections compose into the poses at every loop, so no rounding may accumulate.
+        return torch.stack([orthonormalize(correction) for correction in corrections])
 
     def state_dict(self) -> dict:
         return {

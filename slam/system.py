@@ -47,7 +47,7 @@ from slam.loops import LoopCloser, frame_corrections, move_points
 from slam.mapping import MappingStats, densify, missing_pixels, optimize_map, prune
 from slam.metrics.trajectory import Trajectory
 from slam.mono import Alignment, align_prior, placeholder_depth, scale_shift_module
-from slam.pose import constant_velocity, invert_pose
+from slam.pose import constant_velocity, invert_pose, orthonormalize
 from slam.priors import DepthPrior, ScaleShift
 from slam.render import Camera, resolve_backend
 from slam.semantics import SemanticCodec, SemanticLoss, SemanticTargets
@@ -441,9 +441,9 @@ class SlamSystem:
         corrections = self.loops.add_keyframe(self.keyframes, positions, self.generator)
         if corrections is None:
             return
-        for keyframe, correction in zip(self.keyframes, corrections, strict=True):
-            keyframe.world_to_camera = keyframe.world_to_camera @ invert_pose(correction).to(
-                keyframe.world_to_camera
+        for keyframe, correction in zip(self.keyframes[:-1], corrections[:-1], strict=True):  # newest: I
+            keyframe.world_to_camera = orthonormalize(
+                keyframe.world_to_camera @ invert_pose(correction).to(keyframe.world_to_camera)
             )
         newest = positions[-1]
         per_frame = frame_corrections(positions, corrections, newest + 1)
@@ -452,7 +452,7 @@ class SlamSystem:
             if newest >= 1:
                 self.tracked_poses[newest - 1] = poses[newest - 1]
             for position in range(newest):
-                poses[position] = poses[position] @ invert_pose(per_frame[position])
+                poses[position] = orthonormalize(poses[position] @ invert_pose(per_frame[position]))
         self.map.move_means(move_points(self.map.means.detach(), self.map.anchors, per_frame))
         config = self.config
         if config.loops.refine_iterations > 0:
