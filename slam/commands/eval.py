@@ -35,6 +35,7 @@ from slam.system import SlamError, SlamSystem
 from slam.timing import add_sections
 from treegen.atomic import atomic_write_text
 from treegen.model import load_tree
+from treegen.outputs import check_output
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_machine_arguments(parser)
     parser.add_argument("--out", type=Path, metavar="JSON", help="where to write (default DIR/metrics.json)")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace the --out file if it exists (default: refuse)"
+    )
     parser.set_defaults(func=run)
 
 
@@ -83,6 +87,8 @@ def add_machine_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.every is not None and args.every < 1:
         raise CommandError(f"--every must be a positive integer, got {args.every}")
+    if args.out is not None:  # a user's path: checked before the evaluation, and again before writing
+        check_output(args.out, args.overwrite)
     loaded = load_run(args.run_dir, backend=args.backend, device=args.device)
     state = loaded.state
     every = args.every if args.every is not None else int(state.get("run", {}).get("eval_every", 1))
@@ -94,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     metrics["time_s"] = add_sections(metrics["time_s"], {"evaluation": time.perf_counter() - started})
     out = args.out if args.out is not None else loaded.directory / METRICS
+    if args.out is not None:
+        check_output(args.out, args.overwrite)
     atomic_write_text(out, json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     print(format_summary(metrics))
     print(f"wrote {out}")

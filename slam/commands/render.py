@@ -24,6 +24,7 @@ from slam.pose import invert_pose
 from slam.semantics import SemanticCodec
 from slam.semantics.palette import hierarchy_palettes, write_png
 from slam.visualize import depth_figure, save_figure, semantic_figure
+from treegen.outputs import check_output
 
 WHAT = ("color", "depth", "semantic")
 
@@ -58,11 +59,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "-o", "--output", type=Path, metavar="PNG", help="output file (default DIR/renders/...)"
     )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace the -o file if it exists (default: refuse)"
+    )
     add_machine_arguments(parser)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.output is not None:  # a user's path: checked before loading, and again before writing
+        check_output(args.output, args.overwrite)
     what = args.what or ("semantic" if args.level is not None else "color")
     if args.level is not None and what != "semantic":
         raise CommandError(f"--level is for semantic renders, not --what {what}")
@@ -92,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
             codec if level is not None else None,
             system.config.backend,
         )
+    if args.output is not None:
+        check_output(args.output, args.overwrite)
     _write(out, rendered, codec, level, what)
     print(f"wrote {out}")
     return 0

@@ -263,3 +263,18 @@ def test_a_bad_poses_txt_names_the_file_and_the_line(root: Path, tmp_path: Path,
     (data / "poses.txt").write_text("# poses\n0 0 0 0 0 0 0 1\n1 0 0 0 0 0 1\n", encoding="utf-8")
     code, err = slam(capsys, "run", "--data", data, "--mode", "mono", "--out", tmp_path / "out", "--quiet")
     assert_clean_error(code, err, "poses.txt, line 3: 7 numbers")
+
+
+@pytest.mark.parametrize(
+    ("command", "flag", "name"), [("render", "-o", "view.png"), ("eval", "--out", "metrics.json")]
+)
+def test_render_and_eval_never_replace_a_user_file(
+    finished: Path, tmp_path: Path, capsys, command: str, flag: str, name: str
+) -> None:
+    target = tmp_path / name
+    target.write_bytes(b"the user's own file")
+    code, err = slam(capsys, command, finished, flag, target)
+    assert_clean_error(code, err, "already exists; pass --overwrite to replace it")
+    assert target.read_bytes() == b"the user's own file"
+    assert slam(capsys, command, finished, flag, target, "--overwrite")[0] == 0
+    assert target.read_bytes() != b"the user's own file"
