@@ -315,25 +315,21 @@ def track(
     pose, iterations, renders, coarse_initial_loss = initial, 0, 0, None
     for level in range(config.coarse_levels, 0, -1):
         small_map, small_target, small_camera = coarser(frozen, target, camera, 2**level)
-        pose, _, level_initial_loss, level_iterations, level_renders, _, _ = optimise(
-            small_map, small_target, small_camera, pose, config, backend, None
-        )
-        iterations, renders = iterations + level_iterations, renders + level_renders
+        level = optimise(small_map, small_target, small_camera, pose, config, backend, None)
+        pose, iterations, renders = level.pose, iterations + level.iterations, renders + level.renders
     if config.coarse_levels > 0:
         with torch.no_grad():  # the loss at the start pose, at full resolution, for the result
             image, alpha = frozen.render(initial, camera, backend)
         coarse_initial_loss = float(tracking_loss(image, alpha, target, config))
         renders += 1
     extra = {} if exposure is None else {"exposure": exposure, "exposure_prior": exposure_prior}
-    pose, loss, initial_loss, level_iterations, level_renders, mask_pixels, estimated = optimise(
-        frozen, target, camera, pose, config, backend, term, **extra
-    )
-    iterations, renders = iterations + level_iterations, renders + level_renders
-    if not torch.isfinite(pose).all():
+    final = optimise(frozen, target, camera, pose, config, backend, term, **extra)
+    if not torch.isfinite(final.pose).all():
         raise FloatingPointError("tracking produced a non-finite pose")
     return TrackingResult(
-        pose, loss, initial_loss if coarse_initial_loss is None else coarse_initial_loss, iterations,
-        renders, time.perf_counter() - started, mask_pixels, frozen.clock.seconds - rendering, estimated,
+        final.pose, final.loss, final.initial_loss if coarse_initial_loss is None else coarse_initial_loss,
+        iterations + final.iterations, renders + final.renders, time.perf_counter() - started,
+        final.mask_pixels, frozen.clock.seconds - rendering, final.exposure,
     )  # fmt: skip
 
 
@@ -382,10 +378,23 @@ def coarser(
     return widened, TrackingTarget(color, depth), small
 
 
+@dataclass(frozen=True)
+class _Optimised:
+    """What one optimiser run on one resolution level found (the fields of TrackingResult it fills)."""
+
+    pose: Tensor  # [4, 4] float64 world-to-camera
+    loss: float
+    initial_loss: float
+    iterations: int
+    renders: int
+    mask_pixels: int
+    exposure: Tensor | None = None  # [2] (log gain, bias) when it was estimated
+
+
 def _track_adam(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
     backend: str, odometry: OdometryTerm | None,
-) -> tuple[Tensor, float, float, int, int, int, None]:  # fmt: skip
+) -> _Optimised:  # fmt: skip
     rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     optimizer = torch.optim.Adam(
@@ -418,7 +427,7 @@ def _track_adam(
     iterations = config.adam_iterations if mask_pixels else 1
     initial_loss = 0.0 if initial_loss is None else initial_loss
     best_loss = best_loss if mask_pixels else 0.0
-    return best_pose, best_loss, initial_loss, iterations, iterations, mask_pixels, None
+    return _Optimised(best_pose, best_loss, initial_loss, iterations, iterations, mask_pixels)
 
 
 @dataclass(frozen=True)
@@ -460,7 +469,7 @@ def residual_jacobian(
 def _track_lm(
     frozen: FrozenMap, target: TrackingTarget, camera: Camera, initial: Tensor, config: TrackingConfig,
     backend: str, odometry: OdometryTerm | None, exposure: Tensor | None = None, exposure_prior: float = 0.0,
-) -> tuple[Tensor, float, float, int, int, int, Tensor | None]:  # fmt: skip
+) -> _Optimised:  # fmt: skip
     """LM on the twist, and on the exposure e = (log gain, bias) too when `exposure` (its start) is given:
     the colour residuals then compare the render with the observed colour in the map's exposure."""
     analytic = config.jacobian == "analytic"
@@ -598,4 +607,4 @@ def _track_lm(
             loss = current.loss_on(current.mask, current.valid) + prior_loss(light, int(current.mask.sum()))
             if improvement < config.lm_min_improvement:
                 break
-    return pose, loss, initial_loss, iterations, renders, mask_pixels, light
+    return _Optimised(pose, loss, initial_loss, iterations, renders, mask_pixels, light)
