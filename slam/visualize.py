@@ -31,7 +31,7 @@ from slam.evaluation import FrameRender, FrameSource, frame_renders, ground_trut
 from slam.metrics.alignment import AlignmentError
 from slam.metrics.ate import ate
 from slam.metrics.image import psnr
-from slam.metrics.plot import AXIS_NAMES, top_down_axes
+from slam.metrics.plot import trajectory_figure
 from slam.semantics import Hierarchy, SemanticCodec
 from slam.semantics.palette import colorize, hierarchy_palettes, legend_image, write_png
 from slam.system import SlamSystem
@@ -244,35 +244,3 @@ def write_trajectory_plot(
         aligned = est
         title = f"{len(est)} poses, not aligned ({exc})"
     save_figure(Path(path), trajectory_figure(gt, aligned, title, loops))
-
-
-def trajectory_figure(
-    gt: np.ndarray | None,  # [N, 3] metres, or None to plot the estimate alone
-    est: np.ndarray,  # [N, 3] metres, already aligned to the ground truth
-    title: str,
-    loops: Sequence[tuple[int, int]] = (),  # pairs of positions in `est`
-) -> Figure:
-    """Both trajectories on the two axes of largest ground-truth extent (of the estimate's without ground
-    truth), as slam.metrics.plot draws them, plus the loop closures."""
-    a, b = top_down_axes(est if gt is None else gt)
-    figure = Figure(figsize=(6.4, 5.6), dpi=120)
-    FigureCanvasAgg(figure)
-    ax = figure.subplots()
-    label = "estimate" if gt is None else "estimate (aligned)"
-    if gt is not None:
-        ax.plot(gt[:, a], gt[:, b], "-", color="0.25", lw=1.5, label="ground truth")
-    ax.plot(est[:, a], est[:, b], "-", color="tab:red", lw=1.0, label=label)
-    start = est if gt is None else gt
-    ax.plot(start[:1, a], start[:1, b], "o", color="tab:red" if gt is None else "0.25", ms=5, label="start")
-    for k, (match, query) in enumerate(loops):
-        pair = est[[match, query]]
-        ax.plot(pair[:, a], pair[:, b], "-", color="tab:blue", lw=0.8, alpha=0.7,
-                label=f"loop closures ({len(loops)})" if k == 0 else None)  # fmt: skip
-    ax.set_xlabel(f"{AXIS_NAMES[a]} (m)")
-    ax.set_ylabel(f"{AXIS_NAMES[b]} (m)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, lw=0.4, alpha=0.5)
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(title, fontsize=9)
-    figure.tight_layout()
-    return figure

@@ -37,6 +37,18 @@ def moved(scene: Scene, means_jacobian: torch.Tensor, values_jacobian: torch.Ten
     return scene.means_cam + means_jacobian @ theta, scene.values + values_jacobian @ theta
 
 
+def assert_central_differences(render_at, image_jacobian, alpha_jacobian, step: float) -> None:
+    """Each of the 6 parameters' Jacobian columns against (render(+step e_t) - render(-step e_t)) / 2 step."""
+    for t in range(6):
+        theta = torch.zeros(6, dtype=torch.float64)
+        theta[t] = step
+        (image_plus, alpha_plus), (image_minus, alpha_minus) = render_at(theta), render_at(-theta)
+        image_fd = (image_plus - image_minus) / (2 * step)
+        alpha_fd = (alpha_plus - alpha_minus) / (2 * step)
+        assert torch.allclose(image_jacobian[..., t].permute(2, 0, 1), image_fd, atol=1e-6, rtol=1e-6)
+        assert torch.allclose(alpha_jacobian[..., t], alpha_fd, atol=1e-6, rtol=1e-6)
+
+
 def test_jacobian_matches_central_differences(backend):
     scene = tiny_scene()  # away from every non-smooth point of the compositing rule
     means_jacobian, values_jacobian = parameter_jacobians(scene, 6)
@@ -53,14 +65,7 @@ def test_jacobian_matches_central_differences(backend):
         means, values = moved(scene, means_jacobian, values_jacobian, theta)
         return rasterize(means, scene.radii, scene.opacities, values, scene.camera, backend="torch")
 
-    for t in range(6):
-        theta = torch.zeros(6, dtype=torch.float64)
-        theta[t] = step
-        (image_plus, alpha_plus), (image_minus, alpha_minus) = render_at(theta), render_at(-theta)
-        image_fd = (image_plus - image_minus) / (2 * step)
-        alpha_fd = (alpha_plus - alpha_minus) / (2 * step)
-        assert torch.allclose(image_jacobian[..., t].permute(2, 0, 1), image_fd, atol=1e-6, rtol=1e-6)
-        assert torch.allclose(alpha_jacobian[..., t], alpha_fd, atol=1e-6, rtol=1e-6)
+    assert_central_differences(render_at, image_jacobian, alpha_jacobian, step)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -179,14 +184,7 @@ def test_pose_jacobian_matches_central_differences_of_a_pose(backend):
         moved_values[:, depth_channel] = means[:, 2]
         return rasterize(means, scene.radii, scene.opacities, moved_values, scene.camera, backend="torch")
 
-    for t in range(6):
-        xi = torch.zeros(6, dtype=torch.float64)
-        xi[t] = step
-        (image_plus, alpha_plus), (image_minus, alpha_minus) = render_at(xi), render_at(-xi)
-        image_fd = (image_plus - image_minus) / (2 * step)
-        alpha_fd = (alpha_plus - alpha_minus) / (2 * step)
-        assert torch.allclose(image_jacobian[..., t].permute(2, 0, 1), image_fd, atol=1e-6, rtol=1e-6)
-        assert torch.allclose(alpha_jacobian[..., t], alpha_fd, atol=1e-6, rtol=1e-6)
+    assert_central_differences(render_at, image_jacobian, alpha_jacobian, step)
 
 
 def test_pose_jacobian_bad_inputs_are_named(backend):

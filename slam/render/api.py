@@ -73,8 +73,7 @@ def rasterize(
 ) -> tuple[Tensor, Tensor]:  # ([K, H, W] composited values, [H, W] accumulated alpha)
     """Composite arbitrary per-Gaussian values with the chosen backend. `validate=False` skips the input
     checks of `check_gaussians`, for callers that checked the same Gaussians once (tracking's renders)."""
-    if not isinstance(camera, Camera):
-        raise TypeError(f"camera must be a slam.render.Camera, got {type(camera).__name__}")
+    _check_camera(camera)
     if validate:
         check_gaussians(means_cam, radii, opacities, values)
     rasterizer = get_rasterizer(backend, means_cam.device)
@@ -99,16 +98,14 @@ def rasterize_jacobian(
     every s = `stride`-th row and column (1, 2, 4, 8 or 16; H' = ceil(H / s)). Radii and opacities are
     held fixed. The compiled kernel serves "cpu"; "torch" and "gsplat" (CUDA) use the forward-mode twin in
     `slam.render.torch_backend`."""
-    if not isinstance(camera, Camera):
-        raise TypeError(f"camera must be a slam.render.Camera, got {type(camera).__name__}")
+    _check_camera(camera)
     if validate:
         n = check_gaussians(means_cam, radii, opacities, values)
         _check_tensor("means_jacobian", means_jacobian, means_cam, (n, 3, None))
         if values_jacobian is not None:
             shape = (n, int(values.shape[1]), int(means_jacobian.shape[2]))
             _check_tensor("values_jacobian", values_jacobian, means_cam, shape)
-    if stride not in TANGENT_STRIDES:
-        raise ValueError(f"stride must be one of {', '.join(map(str, TANGENT_STRIDES))}, got {stride!r}")
+    _check_stride(stride)
     values_jacobian = None if values_jacobian is None else values_jacobian.detach()
     args = (
         means_cam.detach(), radii.detach(), opacities.detach(), values.detach(), means_jacobian.detach(),
@@ -140,21 +137,19 @@ def rasterize_pose_jacobian(
     `depth_channel` of `values` is the camera depth z and moves with it, the other channels are constant.
     The compiled kernel builds the twist's motion per Gaussian itself, which saves the [N, 3, 6] and
     [N, K, 6] inputs; other backends build them and call the forward-mode twin."""
-    if not isinstance(camera, Camera):
-        raise TypeError(f"camera must be a slam.render.Camera, got {type(camera).__name__}")
+    _check_camera(camera)
     if validate:
         check_gaussians(means_cam, radii, opacities, values)
     channels = int(values.shape[1])
     if depth_channel is not None and not 0 <= depth_channel < channels:
         raise ValueError(f"depth_channel must be in [0, {channels}) or None, got {depth_channel!r}")
-    if stride not in TANGENT_STRIDES:
-        raise ValueError(f"stride must be one of {', '.join(map(str, TANGENT_STRIDES))}, got {stride!r}")
+    _check_stride(stride)
     if resolve_backend(backend, means_cam.device) == "cpu":
         from slam.render.cpu_backend import rasterize_cpu_pose_jacobian
 
         return rasterize_cpu_pose_jacobian(
-            means_cam.detach(), radii.detach(), opacities.detach(), values.detach(), depth_channel,
-            *camera.raster_args(), stride,
+            means_cam.detach(), radii.detach(), opacities.detach(), values.detach(), depth_channel, camera,
+            stride,
         )  # fmt: skip
     means_jacobian = point_twist_jacobian(means_cam.detach())  # [N, 3, 6]
     values_jacobian = None
@@ -165,6 +160,16 @@ def rasterize_pose_jacobian(
         means_cam, radii, opacities, values, means_jacobian, values_jacobian, camera,
         stride=stride, backend=backend, validate=False,
     )  # fmt: skip
+
+
+def _check_camera(camera: Camera) -> None:
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a slam.render.Camera, got {type(camera).__name__}")
+
+
+def _check_stride(stride: int) -> None:
+    if stride not in TANGENT_STRIDES:
+        raise ValueError(f"stride must be one of {', '.join(map(str, TANGENT_STRIDES))}, got {stride!r}")
 
 
 def check_gaussians(means_cam: Tensor, radii: Tensor, opacities: Tensor, values: Tensor) -> int:

@@ -13,6 +13,7 @@ from torch import Tensor
 from torch.autograd.function import FunctionCtx, once_differentiable
 
 from slam.render.build import extension_status, load_extension
+from slam.render.camera import Camera
 
 
 def cpu_backend_status() -> tuple[bool, str]:
@@ -125,13 +126,7 @@ def rasterize_cpu_pose_jacobian(
     opacities: Tensor,  # [N]
     values: Tensor,  # [N, K]
     depth_channel: int | None,  # the channel of `values` holding camera depth (None: values are constant)
-    fx: float,
-    fy: float,
-    cx: float,
-    cy: float,
-    width: int,
-    height: int,
-    near: float = 0.01,
+    camera: Camera,
     stride: int = 1,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # image [K,H,W], alpha [H,W], [H',W',K,6], [H',W',6]
     """The render and its Jacobian w.r.t. a pose twist applied to the means, the twist's motion built
@@ -139,6 +134,5 @@ def rasterize_cpu_pose_jacobian(
     _check_inputs(means_cam, radii, opacities, values)
     return tuple(load_extension().forward_twist(
         means_cam.contiguous(), radii.contiguous(), opacities.contiguous(), values.contiguous(),
-        -1 if depth_channel is None else int(depth_channel),
-        float(fx), float(fy), float(cx), float(cy), int(width), int(height), float(near), int(stride),
+        -1 if depth_channel is None else int(depth_channel), *camera.raster_args(), int(stride),
     ))  # fmt: skip
