@@ -11,8 +11,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-IDENTITY = (0.0, 0.0)  # (log gain, bias)
-
 
 def to_map_exposure(color: Tensor, exposure: Tensor) -> Tensor:  # [3, ...], [2] -> [3, ...]
     """An observed colour in the map's exposure: (I - b) / exp(g)."""
